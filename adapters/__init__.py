@@ -1,0 +1,1 @@
+"""Policy adapters: UD-VLA, baselines, experts, remote policies."""

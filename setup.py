@@ -1,0 +1,10 @@
+"""Maps the top-level ``suites/`` and ``adapters/`` folders into the ``vla_bench`` namespace."""
+from setuptools import find_packages, setup
+
+ROOTS = {"vla_bench": "vla_bench", "vla_bench.suites": "suites", "vla_bench.adapters": "adapters"}
+packages = []
+for pkg, folder in ROOTS.items():
+    packages.append(pkg)
+    packages += [f"{pkg}.{p}" for p in find_packages(folder)]
+
+setup(packages=packages, package_dir=ROOTS, include_package_data=True)

@@ -1,0 +1,1 @@
+"""Benchmark suites: one package per benchmark, each keeping its simulator quirks to itself."""

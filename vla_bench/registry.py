@@ -1,0 +1,144 @@
+"""Find suites and policies by name.
+
+Built-in names map to import paths and are imported only when used (so listing names never imports a
+simulator). Third parties add their own through the entry-point groups ``vla_bench.suites`` and
+``vla_bench.policies`` (value ``"package.module:factory"``), or pass ``"module:attr"`` directly as a name.
+"""
+from __future__ import annotations
+
+import importlib
+import inspect
+from importlib import metadata
+from typing import Any, Callable
+
+from vla_bench.types import VlaBenchError
+
+SUITE_GROUP = "vla_bench.suites"
+POLICY_GROUP = "vla_bench.policies"
+
+_BUILTIN_SUITES: dict[str, str] = {
+    "calvin": "vla_bench.suites.calvin:CalvinSuite",
+    "libero": "vla_bench.suites.libero:LiberoSuite",
+    "simpler": "vla_bench.suites.simpler:SimplerSuite",
+}
+_BUILTIN_POLICIES: dict[str, str] = {
+    "random": "vla_bench.adapters.baselines:RandomPolicy",
+    "zero": "vla_bench.adapters.baselines:ZeroPolicy",
+    "replay": "vla_bench.adapters.baselines:ReplayPolicy",
+    "calvin-expert": "vla_bench.adapters.calvin_expert:CalvinExpertPolicy",
+    "libero-expert": "vla_bench.suites.libero.expert:LiberoExpertPolicy",
+    "simpler-expert": "vla_bench.suites.simpler.expert:SimplerExpertPolicy",
+    "udvla": "vla_bench.adapters.udvla.policy:UDVLAPolicy",
+    "remote": "vla_bench.adapters.remote.client:RemotePolicy",
+}
+_extra_suites: dict[str, Callable[..., Any] | str] = {}
+_extra_policies: dict[str, Callable[..., Any] | str] = {}
+
+
+def register_suite(name: str, factory: Callable[..., Any] | str) -> None:
+    _extra_suites[name] = factory
+
+
+def register_policy(name: str, factory: Callable[..., Any] | str) -> None:
+    _extra_policies[name] = factory
+
+
+def _entry_points(group: str) -> dict[str, str]:
+    try:
+        return {ep.name: ep.value for ep in metadata.entry_points(group=group)}
+    except Exception:  # pragma: no cover - broken metadata must not break the CLI
+        return {}
+
+
+def _table(kind: str) -> dict[str, Callable[..., Any] | str]:
+    builtin = _BUILTIN_SUITES if kind == "suite" else _BUILTIN_POLICIES
+    extra = _extra_suites if kind == "suite" else _extra_policies
+    group = SUITE_GROUP if kind == "suite" else POLICY_GROUP
+    table: dict[str, Callable[..., Any] | str] = dict(_entry_points(group))
+    table.update(builtin)
+    table.update(extra)
+    return table
+
+
+def suite_names() -> list[str]:
+    return sorted(_table("suite"))
+
+
+def policy_names() -> list[str]:
+    return sorted(_table("policy"))
+
+
+def _load(target: Callable[..., Any] | str, kind: str, name: str) -> Callable[..., Any]:
+    if not isinstance(target, str):
+        return target
+    module, _, attr = target.partition(":")
+    try:
+        mod = importlib.import_module(module)
+    except ModuleNotFoundError as exc:
+        raise VlaBenchError(
+            f"{kind} {name!r} needs module {exc.name!r}, which is not installed. "
+            f"Install the matching extra, e.g. `pip install -e '.[all]'` (or `make install`)."
+        ) from exc
+    try:
+        return getattr(mod, attr)
+    except AttributeError as exc:
+        raise VlaBenchError(f"{kind} {name!r}: {module!r} has no attribute {attr!r}") from exc
+
+
+def resolve(kind: str, name: str) -> Callable[..., Any]:
+    table = _table(kind)
+    if name in table:
+        return _load(table[name], kind, name)
+    if ":" in name:
+        return _load(name, kind, name)
+    raise VlaBenchError(
+        f"unknown {kind} {name!r}; known {kind}s: {', '.join(sorted(table))} "
+        f"(or pass 'module:attr' of your own {kind})"
+    )
+
+
+def _construct(kind: str, name: str, factory: Callable[..., Any], options: dict[str, Any]) -> Any:
+    try:
+        sig = inspect.signature(factory)
+    except (TypeError, ValueError):
+        sig = None
+    if sig is not None and not any(p.kind is p.VAR_KEYWORD for p in sig.parameters.values()):
+        accepted = [p for p in sig.parameters if p not in ("self", "cls")]
+        unknown = sorted(set(options) - set(accepted))
+        if unknown:
+            raise VlaBenchError(
+                f"{kind} {name!r} has no option(s) {', '.join(unknown)}; "
+                f"its options are: {', '.join(accepted) or '(none)'}"
+            )
+    return factory(**options)
+
+
+def make_suite(name: str, **options: Any) -> Any:
+    suite = _construct("suite", name, resolve("suite", name), options)
+    return suite
+
+
+def make_policy(name: str, **options: Any) -> Any:
+    policy = _construct("policy", name, resolve("policy", name), options)
+    if not getattr(policy, "name", None) or getattr(policy, "name") == "policy":
+        try:
+            policy.name = name
+        except AttributeError:
+            pass
+    return policy
+
+
+def parse_options(items: list[str] | None, what: str = "option") -> dict[str, Any]:
+    """Parse ``key=value`` strings; values are read as YAML scalars (numbers, bools, lists)."""
+    import yaml
+
+    out: dict[str, Any] = {}
+    for item in items or []:
+        key, sep, value = item.partition("=")
+        if not sep or not key:
+            raise VlaBenchError(f"bad {what} {item!r}: write it as key=value")
+        try:
+            out[key.replace("-", "_")] = yaml.safe_load(value) if value != "" else ""
+        except yaml.YAMLError:
+            out[key.replace("-", "_")] = value
+    return out

@@ -1,0 +1,216 @@
+"""Plain data types that cross every boundary: observation, action spec, episode spec and results.
+
+Nothing here imports a simulator or a model library.
+"""
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+import json
+import math
+from dataclasses import dataclass, field
+from typing import Any, Literal
+
+import numpy as np
+
+
+class VlaBenchError(Exception):
+    """A user-facing error: bad config, unknown name, missing assets. Its message says what to do."""
+
+
+class ActionError(VlaBenchError):
+    """A policy returned an action the suite cannot execute (wrong shape, NaN, inf, bad gripper value)."""
+
+
+@dataclass(frozen=True)
+class ActionSpec:
+    """What one action is for a suite: its size, ranges and conventions.
+
+    ``low``/``high`` are the range the suite's official evaluations feed the simulator; the harness
+    does not clip (suites decide, as their upstream does). ``gripper_index`` names the gripper entry and
+    ``gripper_convention`` spells out its sign (e.g. ``"+1 open, -1 close"``).
+    """
+
+    dim: int
+    low: tuple[float, ...]
+    high: tuple[float, ...]
+    mode: Literal["relative", "absolute"] = "relative"
+    names: tuple[str, ...] = ()
+    gripper_index: int | None = None
+    gripper_convention: str = ""
+    binary_gripper: bool = False
+    frame: str = ""
+
+    def __post_init__(self) -> None:
+        if len(self.low) != self.dim or len(self.high) != self.dim:
+            raise ValueError(f"ActionSpec: low/high must have {self.dim} entries")
+        if self.names and len(self.names) != self.dim:
+            raise ValueError(f"ActionSpec: names must have {self.dim} entries")
+
+    def validate(self, action: Any) -> np.ndarray:
+        """Return the action(s) as a float64 array of shape (k, dim); raise ActionError naming the problem."""
+        try:
+            arr = np.asarray(action, dtype=np.float64)
+        except (TypeError, ValueError) as exc:
+            raise ActionError(f"policy returned an action that is not numeric ({type(action).__name__}): {exc}")
+        if arr.ndim == 1:
+            arr = arr[None, :]
+        if arr.ndim != 2 or arr.shape[1] != self.dim or arr.shape[0] == 0:
+            raise ActionError(
+                f"policy returned an action of shape {tuple(np.shape(action))}; this suite expects "
+                f"({self.dim},) or an action chunk (k, {self.dim}) with k >= 1"
+            )
+        bad = ~np.isfinite(arr)
+        if bad.any():
+            row, col = map(int, np.argwhere(bad)[0])
+            kind = "NaN" if math.isnan(arr[row, col]) else "inf"
+            raise ActionError(f"policy returned {kind} in action {row} of the chunk, dimension {col}")
+        return arr
+
+
+@dataclass
+class Observation:
+    """What a policy sees at one step.
+
+    ``images``: camera name -> uint8 (H, W, 3). ``proprio``: the suite's proprioceptive vector.
+    ``state``: named low-dimensional arrays (e.g. CALVIN ``robot_obs``/``scene_obs``).
+    ``privileged``: simulator ground truth for scripted experts only; the runner fills it only for
+    policies that declare ``privileged = True``, so learned policies never see it.
+    """
+
+    images: dict[str, np.ndarray]
+    proprio: np.ndarray
+    instruction: str
+    state: dict[str, np.ndarray] = field(default_factory=dict)
+    depth: dict[str, np.ndarray] = field(default_factory=dict)
+    subtask: str | None = None
+    subtask_index: int = 0
+    step: int = 0
+    privileged: dict[str, Any] | None = None
+
+
+@dataclass(frozen=True)
+class EpisodeSpec:
+    """One evaluation episode, fully determined by data (so it can be listed, audited and resumed).
+
+    ``episode_id`` is unique within (suite, split); ``index`` is its position in the split's official order.
+    ``subtasks`` is the chain (CALVIN) or a single task; ``init_state`` is JSON-serialisable.
+    """
+
+    suite: str
+    split: str
+    episode_id: str
+    index: int
+    task: str
+    subtasks: tuple[str, ...]
+    seed: int
+    instructions: tuple[str, ...] = ()
+    init_state: dict[str, Any] = field(default_factory=dict, hash=False, compare=False)
+    max_steps: int = 0
+
+    def to_dict(self) -> dict[str, Any]:
+        d = dataclasses.asdict(self)
+        d["subtasks"] = list(self.subtasks)
+        d["instructions"] = list(self.instructions)
+        return d
+
+    @classmethod
+    def from_dict(cls, d: dict[str, Any]) -> "EpisodeSpec":
+        d = dict(d)
+        d["subtasks"] = tuple(d.get("subtasks", ()))
+        d["instructions"] = tuple(d.get("instructions", ()))
+        return cls(**d)
+
+
+@dataclass
+class StepResult:
+    """Result of one env step, gymnasium-style: terminated = episode over by its rule, truncated = step limit.
+
+    ``subtask_changed`` is set on the step that completed a subtask and moved a chain to the next one
+    (the observation then carries the next instruction).
+    """
+
+    obs: Observation
+    success: bool
+    terminated: bool
+    truncated: bool
+    subtasks_completed: int = 0
+    subtask_changed: bool = False
+    info: dict[str, Any] = field(default_factory=dict)
+
+    @property
+    def done(self) -> bool:
+        return self.terminated or self.truncated
+
+
+@dataclass
+class SubtaskResult:
+    name: str
+    success: bool
+    steps: int
+
+
+@dataclass
+class EpisodeResult:
+    """One finished episode as stored. ``error`` is set when the episode did not finish normally."""
+
+    episode_id: str
+    index: int
+    task: str
+    success: bool
+    subtasks_completed: int = 0
+    steps: int = 0
+    wall_time: float = 0.0
+    subtasks: list[SubtaskResult] = field(default_factory=list)
+    error: str | None = None
+    attempt: int = 1
+    metrics: dict[str, Any] = field(default_factory=dict)
+    video: str | None = None
+
+    def to_dict(self) -> dict[str, Any]:
+        return dataclasses.asdict(self)
+
+    @classmethod
+    def from_dict(cls, d: dict[str, Any]) -> "EpisodeResult":
+        d = dict(d)
+        d["subtasks"] = [SubtaskResult(**s) for s in d.get("subtasks", [])]
+        known = {f.name for f in dataclasses.fields(cls)}
+        return cls(**{k: v for k, v in d.items() if k in known})
+
+
+def _jsonable(obj: Any) -> Any:
+    if dataclasses.is_dataclass(obj):
+        return _jsonable(dataclasses.asdict(obj))
+    if isinstance(obj, dict):
+        return {str(k): _jsonable(v) for k, v in sorted(obj.items())}
+    if isinstance(obj, (list, tuple)):
+        return [_jsonable(v) for v in obj]
+    if isinstance(obj, np.ndarray):
+        return obj.tolist()
+    if isinstance(obj, np.generic):
+        return obj.item()
+    return obj
+
+
+@dataclass(frozen=True)
+class EvalProtocol:
+    """A suite's evaluation protocol as frozen data: everything that decides what a number means.
+
+    ``constants`` holds step limits, wait steps, seeds, image settings, success rule names.
+    ``deviations`` lists named options that differ from the official protocol (empty when official);
+    reports print them under every table they affect.
+    """
+
+    suite: str
+    split: str
+    version: str
+    constants: dict[str, Any] = field(default_factory=dict, hash=False)
+    deviations: tuple[str, ...] = ()
+    asset_checksums: dict[str, str] = field(default_factory=dict, hash=False)
+
+    def to_dict(self) -> dict[str, Any]:
+        return _jsonable(self)
+
+    def fingerprint(self) -> str:
+        text = json.dumps(self.to_dict(), sort_keys=True, separators=(",", ":"))
+        return hashlib.sha256(text.encode()).hexdigest()[:16]
