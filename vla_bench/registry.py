@@ -97,7 +97,12 @@ def resolve(kind: str, name: str) -> Callable[..., Any]:
     )
 
 
-def _construct(kind: str, name: str, factory: Callable[..., Any], options: dict[str, Any]) -> Any:
+def check_options(kind: str, name: str, options: dict[str, Any]) -> None:
+    """Raise if ``name`` is unknown or does not take these options (without constructing anything heavy)."""
+    _check_signature(kind, name, resolve(kind, name), options)
+
+
+def _check_signature(kind: str, name: str, factory: Callable[..., Any], options: dict[str, Any]) -> None:
     try:
         sig = inspect.signature(factory)
     except (TypeError, ValueError):
@@ -110,6 +115,17 @@ def _construct(kind: str, name: str, factory: Callable[..., Any], options: dict[
                 f"{kind} {name!r} has no option(s) {', '.join(unknown)}; "
                 f"its options are: {', '.join(accepted) or '(none)'}"
             )
+        missing = [p.name for p in sig.parameters.values()
+                   if p.default is p.empty and p.kind in (p.POSITIONAL_OR_KEYWORD, p.KEYWORD_ONLY)
+                   and p.name not in ("self", "cls") and p.name not in options]
+        if missing:
+            raise VlaBenchError(
+                f"{kind} {name!r} needs option(s) {', '.join(missing)} (pass e.g. --{kind}-arg {missing[0]}=...)"
+            )
+
+
+def _construct(kind: str, name: str, factory: Callable[..., Any], options: dict[str, Any]) -> Any:
+    _check_signature(kind, name, factory, options)
     return factory(**options)
 
 

@@ -28,7 +28,8 @@ class ActionSpec:
 
     ``low``/``high`` are the range the suite's official evaluations feed the simulator; the harness
     does not clip (suites decide, as their upstream does). ``gripper_index`` names the gripper entry and
-    ``gripper_convention`` spells out its sign (e.g. ``"+1 open, -1 close"``).
+    ``gripper_convention`` spells out its sign (e.g. ``"+1 open, -1 close"``); ``gripper_open`` is the value
+    that opens the gripper (what a no-op policy sends).
     """
 
     dim: int
@@ -39,6 +40,7 @@ class ActionSpec:
     gripper_index: int | None = None
     gripper_convention: str = ""
     binary_gripper: bool = False
+    gripper_open: float = 1.0
     frame: str = ""
 
     def __post_init__(self) -> None:

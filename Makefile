@@ -1,0 +1,67 @@
+# vla-bench: `make eval` runs an evaluation, `make test` the tests. Both set everything up on first use.
+SHELL := /bin/bash
+PYTHON_BIN ?= python3.11
+VENV := .venv
+PY := $(VENV)/bin/python
+PIP := $(VENV)/bin/pip
+SUITE ?= calvin
+POLICY ?= $(if $(filter calvin,$(SUITE)),calvin-expert,$(SUITE)-expert)
+EPISODES ?= 3
+WORKERS ?= 1
+SPLIT ?=
+ARGS ?=
+# Development machines and CI keep the upstream assets beside the repository; users get them from
+# `vla-bench assets fetch` (run automatically by `make eval` when they are missing).
+ifneq ($(wildcard ../shared/assets),)
+export VLA_BENCH_ASSETS ?= $(abspath ../shared/assets)
+endif
+
+.PHONY: eval test bench bench-decoding report install install-% system clean help
+
+help:
+	@echo "make eval [SUITE=calvin|libero|simpler] [POLICY=...] [EPISODES=3] [WORKERS=1] [ARGS='...']"
+	@echo "make test | make bench | make bench-decoding | make report RUNS='results/...'"
+
+$(VENV)/bin/activate:
+	@command -v $(PYTHON_BIN) >/dev/null || { echo "need $(PYTHON_BIN) (Python 3.11)"; exit 1; }
+	$(PYTHON_BIN) -m venv $(VENV)
+	$(PIP) install -q --upgrade pip setuptools wheel
+
+# torch is pinned: the CPU wheel; an unpinned torch would pull a multi-GB CUDA build.
+$(VENV)/.stamp-%: $(VENV)/bin/activate pyproject.toml setup.py
+	$(PIP) install -q torch==2.13.0
+	$(PIP) install -q -e '.[$*]'
+	@touch $@
+
+install-%: $(VENV)/.stamp-%
+	@true
+
+install: install-all
+
+# System packages (Mesa for CPU rendering); each suite's script is idempotent and quick when done.
+system:
+	@for s in suites/*/setup_system.sh; do [ -f "$$s" ] && bash "$$s" || exit 1; done
+
+assets-%: install-%
+	@$(VENV)/bin/vla-bench assets show $* | grep -q "^$*: found" || $(VENV)/bin/vla-bench assets fetch $*
+
+eval: install-$(SUITE)
+	@if [ -f suites/$(SUITE)/setup_system.sh ]; then bash suites/$(SUITE)/setup_system.sh; fi
+	@if [ "$(SUITE)" != "libero" ]; then $(MAKE) --no-print-directory assets-$(SUITE); fi
+	$(VENV)/bin/vla-bench eval --suite $(SUITE) --policy $(POLICY) --episodes $(EPISODES) \
+		--workers $(WORKERS) $(if $(SPLIT),--split $(SPLIT)) $(ARGS)
+
+test: install-all system
+	$(PY) -m pytest -q $(ARGS)
+
+bench: install-all system
+	$(PY) benchmarks/run_all.py
+
+bench-decoding: install-udvla
+	$(PY) benchmarks/bench_decoding.py
+
+report: install-calvin
+	$(VENV)/bin/vla-bench report $(or $(RUNS),$(wildcard results/*/)) --reference
+
+clean:
+	rm -rf $(VENV) *.egg-info .pytest_cache

@@ -1,0 +1,103 @@
+"""Baseline policies that work on every suite: random, zero (no-op) and replay."""
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+
+from vla_bench.policy import BasePolicy
+from vla_bench.types import ActionSpec, EpisodeSpec, Observation, VlaBenchError
+
+
+def _noop(spec: ActionSpec) -> np.ndarray:
+    a = np.zeros(spec.dim)
+    if spec.gripper_index is not None:
+        a[spec.gripper_index] = spec.gripper_open
+    if spec.mode == "absolute":
+        raise VlaBenchError("the zero policy needs a relative action space; this suite's actions are absolute")
+    return a
+
+
+class RandomPolicy(BasePolicy):
+    """Uniform actions inside the suite's ActionSpec range; the gripper is a random ±1 when binary.
+
+    Seeded per episode from (seed, episode seed) so reruns and resumed runs act identically.
+    """
+
+    name = "random"
+    cameras = ()  # needs no pixels: keeps random rollouts fast
+
+    def __init__(self, seed: int = 0, chunk: int = 1, scale: float = 1.0):
+        if chunk < 1:
+            raise VlaBenchError(f"random policy: chunk must be >= 1, got {chunk}")
+        self._options = {"seed": seed, "chunk": chunk, "scale": scale}
+        self.seed, self.chunk, self.scale = seed, chunk, scale
+
+    def reset(self, episode: EpisodeSpec, action_spec: ActionSpec) -> None:
+        super().reset(episode, action_spec)
+        self.rng = np.random.default_rng([self.seed, episode.seed & 0xFFFFFFFF, episode.index])
+
+    def act(self, obs: Observation) -> np.ndarray:
+        spec = self.action_spec
+        low, high = np.asarray(spec.low), np.asarray(spec.high)
+        mid, half = (low + high) / 2, (high - low) / 2 * self.scale
+        a = self.rng.uniform(mid - half, mid + half, size=(self.chunk, spec.dim))
+        if spec.gripper_index is not None:
+            a[:, spec.gripper_index] = self.rng.choice([-1.0, 1.0], size=self.chunk)
+        return a
+
+
+class ZeroPolicy(BasePolicy):
+    """The no-op policy: zero motion, gripper held open. A floor for every success rate."""
+
+    name = "zero"
+    cameras = ()
+
+    def __init__(self):
+        self._options = {}
+
+    def act(self, obs: Observation) -> np.ndarray:
+        return _noop(self.action_spec)
+
+
+class ReplayPolicy(BasePolicy):
+    """Replays recorded actions: a ``.npy`` (T, dim) array for every episode, or an ``.npz`` with one
+    array per episode id. After the recording runs out it sends no-ops."""
+
+    name = "replay"
+    cameras = ()
+
+    def __init__(self, path: str, chunk: int = 1):
+        p = Path(path)
+        if not p.exists():
+            raise VlaBenchError(f"replay policy: no such file {path!r} (give a .npy or .npz of actions)")
+        if p.suffix == ".npy":
+            self.table = {None: np.load(p)}
+        elif p.suffix == ".npz":
+            with np.load(p) as z:
+                self.table = {k: z[k] for k in z.files}
+        else:
+            raise VlaBenchError(f"replay policy: {path!r} must be .npy or .npz")
+        self._options = {"path": str(p.resolve()), "chunk": chunk}
+        self.chunk = chunk
+
+    def reset(self, episode: EpisodeSpec, action_spec: ActionSpec) -> None:
+        super().reset(episode, action_spec)
+        actions = self.table.get(episode.episode_id, self.table.get(None))
+        if actions is None:
+            raise VlaBenchError(f"replay policy: the recording has no actions for episode {episode.episode_id!r}")
+        actions = np.asarray(actions, dtype=np.float64)
+        if actions.ndim != 2 or actions.shape[1] != action_spec.dim:
+            raise VlaBenchError(
+                f"replay policy: recorded actions have shape {actions.shape}, the suite needs (T, {action_spec.dim})"
+            )
+        self.actions, self.t = actions, 0
+
+    def act(self, obs: Observation) -> np.ndarray:
+        if obs.step == 0:  # CALVIN resets policies at every subtask; the recording spans the whole chain
+            self.t = 0
+        if self.t >= len(self.actions):
+            return _noop(self.action_spec)
+        out = self.actions[self.t:self.t + self.chunk]
+        self.t += len(out)
+        return out

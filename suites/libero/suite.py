@@ -1,0 +1,79 @@
+"""The LIBERO suite: splits, official episode lists and protocol; the env is built lazily."""
+from __future__ import annotations
+
+from typing import Any
+
+from vla_bench.suite import EnvConfig, check_split
+from vla_bench.types import EpisodeSpec, EvalProtocol, VlaBenchError
+from vla_bench.suites.libero import protocol as P
+from vla_bench.suites.libero import tasks as T
+
+
+def episode_id(task_id: int, init_index: int) -> str:
+    return f"t{task_id:02d}_e{init_index:02d}"
+
+
+class LiberoSuite:
+    """LIBERO on robosuite/MuJoCo under the OpenVLA/openpi protocol.
+
+    Options (all official by default; any other value is listed in the protocol's deviations):
+    ``image_size`` render resolution of both cameras (official 256), ``msaa`` MuJoCo's 4x multisampling
+    (off renders ~2x faster, changes pixels), ``hard_reset`` rebuild the model at every reset as the
+    evaluations do, ``env_seed`` (openpi 7, OpenVLA 0).
+    """
+
+    name = "libero"
+    default_split = P.DEFAULT_SPLIT
+
+    def __init__(self, image_size: int = P.RENDER_SIZE, msaa: bool = True, hard_reset: bool = True,
+                 env_seed: int = P.ENV_SEED):
+        if not isinstance(image_size, int) or isinstance(image_size, bool) or not 32 <= image_size <= 1024:
+            raise VlaBenchError(f"libero: image_size must be an integer in 32..1024 (official 256), got {image_size!r}")
+        if not isinstance(env_seed, int) or isinstance(env_seed, bool) or env_seed < 0:
+            raise VlaBenchError(f"libero: env_seed must be a non-negative integer, got {env_seed!r}")
+        self._options = {"image_size": image_size, "msaa": bool(msaa), "hard_reset": bool(hard_reset),
+                         "env_seed": env_seed}
+
+    def options(self) -> dict[str, Any]:
+        return dict(self._options)
+
+    def splits(self) -> list[str]:
+        return list(P.SPLITS)
+
+    def tasks(self, split: str | None = None) -> list[str]:
+        split = check_split(self, split)
+        return [t.name for t in T.task_list(split)]
+
+    def instructions(self, split: str | None = None) -> list[str]:
+        split = check_split(self, split)
+        return [t.language for t in T.task_list(split)]
+
+    def episodes(self, split: str | None = None) -> list[EpisodeSpec]:
+        split = check_split(self, split)
+        out = []
+        for t in T.task_list(split):
+            for k in range(P.NUM_INIT_STATES):
+                out.append(
+                    EpisodeSpec(
+                        suite=self.name,
+                        split=split,
+                        episode_id=episode_id(t.task_id, k),
+                        index=len(out),
+                        task=t.name,
+                        subtasks=(t.name,),
+                        seed=self._options["env_seed"],
+                        instructions=(t.language,),
+                        init_state={"task_id": t.task_id, "init_state_index": k},
+                        max_steps=P.MAX_STEPS[split],
+                    )
+                )
+        return out
+
+    def protocol(self, split: str | None = None) -> EvalProtocol:
+        split = check_split(self, split)
+        return P.make_protocol(split, self._options, T.checksums(split))
+
+    def make_env(self, config: EnvConfig | None = None):
+        from vla_bench.suites.libero.env import LiberoEnv
+
+        return LiberoEnv(self, config or EnvConfig())

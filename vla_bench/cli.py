@@ -1,0 +1,204 @@
+"""`vla-bench`: eval, report, list, assets, serve."""
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+from pathlib import Path
+
+from vla_bench import __version__
+from vla_bench.types import VlaBenchError
+
+
+def _add_eval(sub) -> None:
+    p = sub.add_parser("eval", help="evaluate a policy on a suite (resumes if the run directory exists)")
+    p.add_argument("--suite", required=True, help="suite name (see `vla-bench list`) or module:Class")
+    p.add_argument("--split", help="split (default: the suite's default)")
+    p.add_argument("--suite-arg", action="append", default=[], metavar="KEY=VALUE", help="suite option")
+    p.add_argument("--policy", default="random", help="policy name (see `vla-bench list`) or module:Class")
+    p.add_argument("--policy-arg", action="append", default=[], metavar="KEY=VALUE", help="policy option")
+    p.add_argument("--episodes", type=int, help="evaluate the first N episodes of the split (official order)")
+    p.add_argument("--episodes-per-task", type=int, help="the first N episodes of every task")
+    p.add_argument("--task", action="append", dest="tasks", help="restrict to this task (repeatable)")
+    p.add_argument("--workers", type=int, default=1, help="worker processes (0 = run in this process)")
+    p.add_argument("--backend", default="local", choices=["local", "ray"], help="where workers run")
+    p.add_argument("--run-name", help="run directory name (default: SUITE-SPLIT-POLICY)")
+    p.add_argument("--results-dir", default="results", help="parent folder of run directories")
+    p.add_argument("--label", help="name of this run's row in reports (default: the policy name)")
+    p.add_argument("--video", action="store_true", help="write one mp4 per episode into RUN/videos/")
+    p.add_argument("--retry-errors", action="store_true", help="on resume, run errored episodes again")
+    p.add_argument("--episode-timeout", type=float, help="fail an episode that runs longer (seconds)")
+    p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    p.add_argument("--no-report", action="store_true", help="do not print the results table at the end")
+
+
+def _cmd_eval(args) -> int:
+    from vla_bench.registry import parse_options
+    from vla_bench.runner import EvalConfig, evaluate
+
+    cfg = EvalConfig(suite=args.suite, policy=args.policy, split=args.split,
+                     suite_options=parse_options(args.suite_arg, "--suite-arg"),
+                     policy_options=parse_options(args.policy_arg, "--policy-arg"),
+                     episodes=args.episodes, episodes_per_task=args.episodes_per_task, tasks=args.tasks,
+                     workers=args.workers, backend=args.backend, run_name=args.run_name,
+                     results_dir=args.results_dir, video=args.video, retry_errors=args.retry_errors,
+                     episode_timeout=args.episode_timeout, progress=not args.no_progress, label=args.label)
+    run_dir = evaluate(cfg)
+    print(f"results: {run_dir}")
+    if not args.no_report:
+        from vla_bench.report import build_tables, load_runs, to_markdown, write_report
+
+        tables = build_tables(load_runs([run_dir]))
+        write_report(tables, run_dir)
+        print(to_markdown(tables))
+    return 0
+
+
+def _cmd_report(args) -> int:
+    from vla_bench.report import build_tables, load_runs, to_json, to_markdown, write_report
+
+    tables = build_tables(load_runs(args.runs), reference=args.reference, ci=not args.no_ci)
+    out = Path(args.out) if args.out else (Path(args.runs[0]) if len(args.runs) == 1 else Path("results/report"))
+    paths = write_report(tables, out)
+    if args.format == "md":
+        print(to_markdown(tables))
+    elif args.format == "json":
+        print(to_json(tables))
+    else:
+        for t in tables:
+            print(f"# {t.name}")
+            print(t.frame.to_csv(index=False))
+    print(f"written: {', '.join(str(p) for p in paths)}", file=sys.stderr)
+    return 0
+
+
+def _cmd_list(args) -> int:
+    from vla_bench import registry
+
+    if not args.suite:
+        print("suites:   " + ", ".join(registry.suite_names()))
+        print("policies: " + ", ".join(registry.policy_names()))
+        return 0
+    from vla_bench.suite import check_split
+
+    suite = registry.make_suite(args.suite, **registry.parse_options(args.suite_arg, "--suite-arg"))
+    split = check_split(suite, args.split)
+    if args.episodes:
+        eps = suite.episodes(split)
+        if args.json:
+            json.dump([e.to_dict() for e in eps], sys.stdout, indent=1)
+            print()
+        else:
+            for e in eps:
+                print(f"{e.index:5d}  {e.episode_id}  seed={e.seed}  " + " -> ".join(e.subtasks))
+        return 0
+    if args.json:
+        print(json.dumps({"suite": suite.name, "splits": suite.splits(), "split": split,
+                          "tasks": suite.tasks(split), "protocol": suite.protocol(split).to_dict()}, indent=1))
+        return 0
+    print(f"suite {suite.name}; splits: {', '.join(suite.splits())} (default {suite.default_split})")
+    print(f"tasks of {split} ({len(suite.tasks(split))}):")
+    for t in suite.tasks(split):
+        print(f"  {t}")
+    proto = suite.protocol(split)
+    print(f"protocol {proto.version} (fingerprint {proto.fingerprint()}): "
+          + ", ".join(f"{k}={v}" for k, v in proto.constants.items()))
+    if proto.deviations:
+        print("deviations: " + "; ".join(proto.deviations))
+    return 0
+
+
+def _cmd_assets(args) -> int:
+    from vla_bench import assets
+
+    packs = assets.known_packs()
+    if args.action == "fetch":
+        if not args.name:
+            raise VlaBenchError(f"name the pack to fetch: one of {', '.join(sorted(packs))}")
+        assets.fetch(args.name)
+        return 0
+    roots = assets.candidate_roots()
+    print("asset roots, in order: " + "; ".join(f"{label} = {root}" for label, root in roots))
+    for name, pack in sorted(packs.items()):
+        if args.name and name != args.name:
+            continue
+        try:
+            folder = assets.resolve(pack)
+            status = f"found at {folder}"
+            if args.action == "verify":
+                n = len(assets.verify(pack, folder))
+                status += f", {n} checksums ok"
+        except VlaBenchError as exc:
+            status = "MISSING" if args.action != "verify" else f"FAILED: {exc}"
+            if args.action == "verify":
+                print(f"{name}: {status}")
+                return 1
+        print(f"{name}: {status}")
+    return 0
+
+
+def _add_serve(sub) -> None:
+    try:
+        from vla_bench.adapters.remote.server import add_serve_arguments
+    except ImportError:
+        add_serve_arguments = None
+    p = sub.add_parser("serve", help="serve a policy over the openpi-compatible WebSocket protocol")
+    if add_serve_arguments is not None:
+        add_serve_arguments(p)
+    p.set_defaults(serve_available=add_serve_arguments is not None)
+
+
+def _cmd_serve(args) -> int:
+    if not getattr(args, "serve_available", False):
+        raise VlaBenchError("`vla-bench serve` needs the remote extra: pip install -e '.[remote]'")
+    from vla_bench.adapters.remote.server import serve_main
+
+    return serve_main(args) or 0
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="vla-bench", description=__doc__)
+    parser.add_argument("--version", action="version", version=f"vla-bench {__version__}")
+    sub = parser.add_subparsers(dest="command", required=True)
+    _add_eval(sub)
+    p = sub.add_parser("report", help="tables from one or more run directories")
+    p.add_argument("runs", nargs="+", help="run directories")
+    p.add_argument("--format", choices=["md", "csv", "json"], default="md", help="what to print")
+    p.add_argument("--reference", action="store_true", help="add the published rows of the UD-VLA paper")
+    p.add_argument("--no-ci", action="store_true", help="omit the 95%% intervals")
+    p.add_argument("--out", help="folder for report.md/.json/.csv (default: the run dir, or results/report)")
+    p = sub.add_parser("list", help="suites and policies; a suite's splits, tasks, protocol and episodes")
+    p.add_argument("suite", nargs="?")
+    p.add_argument("--split")
+    p.add_argument("--suite-arg", action="append", default=[], metavar="KEY=VALUE")
+    p.add_argument("--episodes", action="store_true", help="print every episode spec of the split")
+    p.add_argument("--json", action="store_true")
+    p = sub.add_parser("assets", help="where assets resolve from; fetch or verify them")
+    p.add_argument("action", nargs="?", choices=["show", "fetch", "verify"], default="show")
+    p.add_argument("name", nargs="?")
+    _add_serve(sub)
+    return parser
+
+
+COMMANDS = {"eval": _cmd_eval, "report": _cmd_report, "list": _cmd_list, "assets": _cmd_assets,
+            "serve": _cmd_serve}
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    try:
+        return COMMANDS[args.command](args)
+    except VlaBenchError as exc:
+        print(f"vla-bench: error: {exc}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print("vla-bench: interrupted; finished episodes are saved, rerun the same command to resume",
+              file=sys.stderr)
+        return 130
+    except BrokenPipeError:
+        os._exit(0)
+
+
+if __name__ == "__main__":
+    sys.exit(main())
