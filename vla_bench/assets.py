@@ -50,7 +50,7 @@ def register_pack(pack: AssetPack) -> None:
 
 def known_packs() -> dict[str, AssetPack]:
     # Importing suite metadata modules registers their packs; none of them import a simulator.
-    for mod in ("vla_bench.suites.calvin.assets", "vla_bench.suites.simpler.assets"):
+    for mod in ("vla_bench.suites.calvin.assets", "vla_bench.suites.simpler.assets", "vla_bench.adapters.udvla.assets"):
         try:
             __import__(mod)
         except ImportError:
