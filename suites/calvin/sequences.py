@@ -160,10 +160,11 @@ def _sample_condition(index: int, state: dict, n: int) -> list[list[str]]:
     return kept
 
 
-def generate() -> list[tuple[dict, list[str]]]:
-    """All 1000 (condition, 5 subtasks) pairs in official order, computed from scratch."""
+def generate(num_sequences: int = NUM_SEQUENCES) -> list[tuple[dict, list[str]]]:
+    """All (condition, 5 subtasks) pairs in official order, computed from scratch (upstream
+    ``get_sequences(num_sequences)``; other counts are NOT a prefix of the 1000)."""
     conds = initial_conditions()
-    base, extra = divmod(NUM_SEQUENCES, len(conds))
+    base, extra = divmod(num_sequences, len(conds))
     pairs = []
     for i, cond in enumerate(conds):
         for seq in _sample_condition(i, cond, base + (1 if i < extra else 0)):
@@ -236,36 +237,42 @@ def scene_obs_matrix_sha256(pairs) -> str:
     return hashlib.sha256(mat.tobytes()).hexdigest()
 
 
-def cache_path() -> Path:
+def cache_path(num_sequences: int = NUM_SEQUENCES) -> Path:
     base = os.environ.get("XDG_CACHE_HOME") or os.path.join(os.path.expanduser("~"), ".cache")
-    return Path(base) / "vla-bench" / "calvin" / f"{VERSION}.json"
+    return Path(base) / "vla-bench" / "calvin" / f"{VERSION}-n{num_sequences}.json"
 
 
-def _verified(text: str) -> bool:
-    return hashlib.sha256(text.encode()).hexdigest() == SEQUENCES_SHA256
+def _sha(text: str) -> str:
+    return hashlib.sha256(text.encode()).hexdigest()
 
 
-@lru_cache(maxsize=1)
-def official_sequences() -> tuple[tuple[dict, tuple[str, ...]], ...]:
-    """The 1000 official pairs; loaded from the hash-verified cache, else generated (and checked) and cached."""
-    path = cache_path()
+@lru_cache(maxsize=4)
+def official_sequences(num_sequences: int = NUM_SEQUENCES) -> tuple[tuple[dict, tuple[str, ...]], ...]:
+    """The official pairs; loaded from the hash-verified user cache, else generated and cached.
+
+    For 1000 the text must hash to the spec's SHA-256; other counts are checked against the hash stored
+    with the cache file (upstream publishes none)."""
+    expected = SEQUENCES_SHA256 if num_sequences == NUM_SEQUENCES else None
+    path = cache_path(num_sequences)
     text = None
     if path.exists():
         try:
-            cached = json.loads(path.read_text())["lines"]
-            text = "\n".join(cached) if _verified("\n".join(cached)) else None
+            data = json.loads(path.read_text())
+            cand = "\n".join(data["lines"])
+            if data.get("version") == VERSION and _sha(cand) == (expected or data["sha256"]):
+                text = cand
         except (OSError, ValueError, KeyError, TypeError):
             text = None
     if text is None:
-        text = sequences_text(generate())
-        if not _verified(text):
+        text = sequences_text(generate(num_sequences))
+        if expected and _sha(text) != expected:
             raise VlaBenchError("CALVIN sequence generation did not reproduce the official SHA-256 "
                                 "(NumPy's legacy RNG changed?); refusing to evaluate on different sequences")
         try:
             path.parent.mkdir(parents=True, exist_ok=True)
             tmp = path.with_suffix(f".tmp{os.getpid()}")
-            tmp.write_text(json.dumps({"version": VERSION, "sha256": SEQUENCES_SHA256,
-                                       "lines": text.split("\n")}))
+            tmp.write_text(json.dumps({"version": VERSION, "num_sequences": num_sequences,
+                                       "sha256": _sha(text), "lines": text.split("\n")}))
             os.replace(tmp, path)
         except OSError:
             pass  # read-only home: regenerate next time

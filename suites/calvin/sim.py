@@ -47,6 +47,7 @@ LOWER_LIMITS = np.array([-2.8973, -1.7628, -2.8973, -3.0718, -2.8973, -0.0175, -
 UPPER_LIMITS = np.array([2.8973, 1.7628, 2.8973, -0.0698, 2.8973, 3.7525, 2.8973])
 MAX_REL_POS, MAX_REL_ORN = 0.02, 0.05
 OFF_COLOR = (1, 1, 1, 1)
+RENDERERS = ("tiny", "egl")  # tiny = TinyRenderer (CPU, plain DIRECT); egl = upstream's default plugin
 
 
 def _load_yaml(path: Path) -> dict:
@@ -67,7 +68,11 @@ class _Camera:
 
 
 class CalvinSim:
-    def __init__(self, scene: str = "D", cameras=CAMERAS, image_size: int | None = None, root: Path | None = None):
+    def __init__(self, scene: str = "D", cameras=CAMERAS, image_size: int | None = None, root: Path | None = None,
+                 renderer: str = "tiny"):
+        if renderer not in RENDERERS:
+            raise VlaBenchError(f"unknown CALVIN renderer {renderer!r}; choose one of {', '.join(RENDERERS)}")
+        self.renderer = renderer
         if scene not in SCENES:
             raise VlaBenchError(f"unknown CALVIN scene {scene!r}; choose one of {', '.join(SCENES)}")
         bad = [c for c in cameras if c not in CAMERAS]
@@ -87,7 +92,12 @@ class CalvinSim:
 
     # ---------------------------------------------------------------- construction (spec §1, §2.2, §3.3)
     def _build(self) -> None:
-        self.p = p = BulletClient(connection_mode=pb.DIRECT)
+        if self.renderer == "egl":
+            # As upstream: DIRECT with the largest camera size, then the EGL plugin (spec §1, §4.3).
+            self.p = p = BulletClient(connection_mode=pb.DIRECT, options="--width=200 --height=200")
+            self._load_egl()
+        else:
+            self.p = p = BulletClient(connection_mode=pb.DIRECT)
         p.resetSimulation()
         p.setPhysicsEngineParameter(deterministicOverlappingPairs=1)
         p.setTimeStep(1.0 / 240.0)
@@ -104,6 +114,16 @@ class CalvinSim:
                                                     cameraUpVector=c["up_vector"])
         self._proj = {n: p.computeProjectionMatrixFOV(fov=c.fov, aspect=c.aspect, nearVal=c.near, farVal=c.far)
                       for n, c in self._cams.items()}
+
+    def _load_egl(self) -> None:
+        import importlib.util
+
+        egl = importlib.util.find_spec("eglRenderer")
+        plugin = self.p.loadPlugin(egl.origin, "_eglRendererPlugin") if egl and egl.origin else -1
+        if plugin < 0:
+            self.p.disconnect()
+            raise VlaBenchError("CALVIN renderer 'egl': PyBullet's eglRenderer plugin could not be loaded "
+                                "(needs libEGL, e.g. apt-get install libegl1); use renderer='tiny'")
 
     def _load_robot(self) -> None:
         p, sc = self.p, self.scene_cfg
@@ -243,6 +263,10 @@ class CalvinSim:
     def step(self, action, render: bool = True) -> dict:
         """One 30 Hz control step; returns the observation (images only if ``render``)."""
         self.apply_action(action)
+        return self.step_physics(render)
+
+    def step_physics(self, render: bool = True) -> dict:
+        """The part of a step after the motor commands: 8 substeps, scene update, observation."""
         for _ in range(ACTION_REPEAT):
             self.p.stepSimulation()
         self._update_scene()

@@ -1,0 +1,178 @@
+"""The CALVIN episode env: one 5-subtask chain per episode on a reused ``CalvinSim`` (spec §6.8).
+
+``reset(spec)`` resets the sim from ``spec.init_state`` (robot_obs/scene_obs, or the condition). ``step(a)``
+executes one action, then checks ONLY the current subtask's predicate against the info taken when that
+subtask started. On success the chain moves on in place (no reset; fresh start info; ``subtask_changed``;
+next instruction). It ends at the first subtask that fails within ``max_steps`` (360; ``truncated``) or after
+all 5 (``terminated``, ``success``).
+
+Observation: ``images`` {"rgb_static" 200x200x3, "rgb_gripper" 84x84x3} (only the cameras asked for),
+``proprio`` = robot_obs (15), ``state`` {"robot_obs", "scene_obs"}, ``depth`` {"depth_static", ...} when
+asked for. With ``EnvConfig(privileged=True)``, ``obs.privileged`` holds (for scripted experts only):
+  robot_obs, scene_obs, info (the full upstream info dict: block poses/velocities/contacts, door, button,
+  switch and light states), tcp_pos/tcp_quat/tcp_euler (measured), target_pos/target_euler (the relative-
+  action target), gripper_width, gripper_action, blocks {name: uid, pos, quat, euler, aabb},
+  table_links {button_link, switch_link, slide_link, drawer_link, led_link, light_link, plank_link,
+  base_link: index, pos, quat, aabb}, table_joints {base__slide, base__drawer, base__button, base__switch:
+  index, state, limits}, uids, thresholds (button/switch), scene, plus subtask, subtask_index,
+  subtask_step, subtask_start_info.
+The env object also exposes ``sim`` (``CalvinSim``: ``tcp_pose()``, ``target_pose()``, ``link_pose(name)``,
+``link_aabb(name)``, ``get_info()``, ``privileged()``) and ``tcp_pose()`` directly.
+"""
+from __future__ import annotations
+
+import numpy as np
+
+from vla_bench.suite import EnvConfig
+from vla_bench.suites.calvin import oracle, sequences
+from vla_bench.suites.calvin.sim import CAMERAS, CalvinSim
+from vla_bench.types import ActionError, ActionSpec, EpisodeSpec, Observation, StepResult, SubtaskResult, VlaBenchError
+
+EP_LEN = 360
+NAMES = ("x", "y", "z", "roll", "pitch", "yaw", "gripper")
+GRIPPER = "+1 open, -1 close (any float is binarised: +1 if a[6] > 0 else -1, as upstream's policy wrapper)"
+
+RELATIVE_SPEC = ActionSpec(
+    dim=7, low=(-1.0,) * 7, high=(1.0,) * 7, mode="relative", names=NAMES, gripper_index=6,
+    gripper_convention=GRIPPER, binary_gripper=True,
+    frame="world-frame TCP deltas: 0.02 m and 0.05 rad (PyBullet Euler) per unit, added to a target pose "
+          "that is set at reset and never re-synced; the env does not clip (as upstream)",
+)
+ABSOLUTE_SPEC = ActionSpec(
+    dim=7, low=(-1.0, -1.0, 0.0, -np.pi, -np.pi, -np.pi, -1.0), high=(1.0, 1.0, 1.5, np.pi, np.pi, np.pi, 1.0),
+    mode="absolute", names=NAMES, gripper_index=6, gripper_convention=GRIPPER, binary_gripper=True,
+    frame="world-frame TCP pose: position (m) and PyBullet Euler (rad); IK to joint targets, no clipping",
+)
+
+
+def camera_names(cameras) -> tuple[str, ...]:
+    out = []
+    for c in (CAMERAS if cameras is None else cameras):
+        name = c[4:] if c.startswith("rgb_") else c
+        if name not in CAMERAS:
+            raise VlaBenchError(f"unknown CALVIN camera {c!r}; available: rgb_static, rgb_gripper")
+        out.append(name)
+    return tuple(dict.fromkeys(out))
+
+
+def init_obs(init_state) -> tuple[np.ndarray, np.ndarray]:
+    """(robot_obs, scene_obs) from an EpisodeSpec.init_state; clear VlaBenchErrors for bad input."""
+    if not isinstance(init_state, dict):
+        raise VlaBenchError(f"CALVIN init_state must be a dict, got {type(init_state).__name__}")
+    if "robot_obs" in init_state or "scene_obs" in init_state:
+        out = []
+        for key, n in (("robot_obs", 15), ("scene_obs", 24)):
+            try:
+                v = np.asarray(init_state[key], dtype=np.float64)
+            except KeyError:
+                raise VlaBenchError(f"CALVIN init_state has no {key!r} (needs robot_obs (15) and scene_obs (24))")
+            except (TypeError, ValueError):
+                raise VlaBenchError(f"CALVIN init_state[{key!r}] is not numeric")
+            if v.shape != (n,) or not np.isfinite(v).all():
+                raise VlaBenchError(f"CALVIN init_state[{key!r}] must be {n} finite numbers, got shape {v.shape}")
+            out.append(v)
+        if out[1][4] not in (0, 1) or out[1][5] not in (0, 1):
+            raise VlaBenchError("CALVIN scene_obs[4:6] (lightbulb, led) must be 0 or 1")
+        return out[0], out[1]
+    if "condition" in init_state:
+        return sequences.condition_to_obs(init_state["condition"])
+    raise VlaBenchError("CALVIN init_state needs robot_obs+scene_obs or a condition, got keys "
+                        f"{sorted(init_state)}")
+
+
+class CalvinEpisodeEnv:
+    def __init__(self, config: EnvConfig = EnvConfig(), scene: str = "D", action_mode: str = "relative",
+                 renderer: str = "tiny"):
+        if action_mode not in ("relative", "absolute"):
+            raise VlaBenchError(f"unknown CALVIN action_mode {action_mode!r}; choose relative or absolute")
+        self.config = config
+        self.cameras = camera_names(config.cameras)
+        self.action_spec = RELATIVE_SPEC if action_mode == "relative" else ABSOLUTE_SPEC
+        self.sim = CalvinSim(scene=scene, cameras=self.cameras, image_size=config.image_size, renderer=renderer)
+        self.tasks = oracle.load_tasks()
+        self.episode: EpisodeSpec | None = None
+
+    # ------------------------------------------------------------------ episode API
+    def reset(self, episode: EpisodeSpec) -> Observation:
+        subtasks = tuple(episode.subtasks)
+        if not subtasks:
+            raise VlaBenchError(f"CALVIN episode {episode.episode_id!r} has no subtasks")
+        unknown = [t for t in subtasks if t not in self.tasks]
+        if unknown:
+            raise VlaBenchError(f"CALVIN episode {episode.episode_id!r}: unknown subtask(s) {unknown}")
+        if episode.instructions and len(episode.instructions) != len(subtasks):
+            raise VlaBenchError(f"CALVIN episode {episode.episode_id!r}: {len(episode.instructions)} "
+                                f"instructions for {len(subtasks)} subtasks")
+        robot_obs, scene_obs = init_obs(episode.init_state)
+        self.episode, self.subtasks = episode, subtasks
+        self.instructions = tuple(episode.instructions) or subtasks
+        self.max_steps = episode.max_steps or EP_LEN
+        self.index, self.subtask_step, self.total_steps = 0, 0, 0
+        self.results: list[SubtaskResult] = []
+        self.done = False
+        obs = self.sim.reset(robot_obs, scene_obs)
+        self._info = self.sim.get_info()
+        self.start_info = self._info
+        return self._observation(obs)
+
+    def step(self, action) -> StepResult:
+        if self.episode is None or self.done:
+            raise VlaBenchError("CALVIN env: call reset(episode) before step() (and after an episode ends)")
+        a = np.asarray(action, dtype=np.float64).reshape(-1)
+        if a.shape != (7,) or not np.isfinite(a).all():
+            raise ActionError(f"CALVIN action must be 7 finite numbers, got shape {np.shape(action)}")
+        if self.action_spec.mode == "relative":
+            self.sim.apply_action(a)
+        else:
+            self.sim.apply_action((a[:3], a[3:6], a[6]))
+        raw = self.sim.step_physics(render=bool(self.cameras))
+        self._info = info = self.sim.get_info()
+        self.subtask_step += 1
+        self.total_steps += 1
+        evaluated = self.index
+        name = self.subtasks[evaluated]
+        changed = terminated = truncated = False
+        if oracle.task_achieved(name, self.start_info, info, self.tasks):
+            self.results.append(SubtaskResult(name, True, self.subtask_step))
+            self.index += 1
+            if self.index == len(self.subtasks):
+                terminated = True
+            else:
+                changed, self.start_info, self.subtask_step = True, info, 0
+        elif self.subtask_step >= self.max_steps:
+            self.results.append(SubtaskResult(name, False, self.subtask_step))
+            truncated = True
+        self.done = terminated or truncated
+        completed = sum(r.success for r in self.results)
+        obs = self._observation(raw)
+        return StepResult(obs=obs, success=terminated, terminated=terminated, truncated=truncated,
+                          subtasks_completed=completed, subtask_changed=changed,
+                          info={"subtask": name, "subtask_index": evaluated,
+                                "subtask_step": self.subtask_step})
+
+    def summary(self) -> dict:
+        completed = sum(r.success for r in self.results)
+        return {"subtasks": list(self.results),
+                "metrics": {"subtasks_completed": completed, "chain": list(self.subtasks),
+                            "failed_subtask": next((r.name for r in self.results if not r.success), None)}}
+
+    def tcp_pose(self) -> tuple[np.ndarray, np.ndarray]:
+        """Measured TCP position (3,) and quaternion xyzw (4,)."""
+        return self.sim.tcp_pose()
+
+    def close(self) -> None:
+        self.sim.close()
+
+    # ------------------------------------------------------------------ helpers
+    def _observation(self, raw: dict) -> Observation:
+        i = min(self.index, len(self.subtasks) - 1)
+        images = {k: v for k, v in raw["rgb_obs"].items()}
+        depth = dict(raw["depth_obs"]) if self.config.depth else {}
+        priv = None
+        if self.config.privileged:
+            priv = self.sim.privileged(self._info)
+            priv.update(subtask=self.subtasks[i], subtask_index=i, subtask_step=self.subtask_step,
+                        subtask_start_info=self.start_info)
+        return Observation(images=images, proprio=raw["robot_obs"], instruction=self.instructions[i],
+                           state={"robot_obs": raw["robot_obs"], "scene_obs": raw["scene_obs"]}, depth=depth,
+                           subtask=self.subtasks[i], subtask_index=i, step=self.total_steps, privileged=priv)

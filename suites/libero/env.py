@@ -1,0 +1,253 @@
+"""One LIBERO episode env per worker: rebuilds the task scene only when the task changes.
+
+Follows the OpenVLA/openpi loop: ``seed``, ``reset``, ``set_init_state(init_states[k])``, 10 no-op wait
+steps, then at most ``max_steps`` policy actions; the first step where LIBERO's goal check holds ends the
+episode with success. Images are the robosuite frames with both axes reversed (the 180-degree flip the
+published evaluations feed their policies).
+"""
+from __future__ import annotations
+
+from typing import Any
+
+import numpy as np
+
+from vla_bench.suite import EnvConfig
+from vla_bench.types import ActionSpec, EpisodeSpec, Observation, StepResult, SubtaskResult, VlaBenchError
+from vla_bench.suites.libero import protocol as P
+from vla_bench.suites.libero import tasks as T
+from vla_bench.suites.libero.runtime import import_libero_envs
+
+ACTION_SPEC = ActionSpec(
+    dim=7,
+    low=(-1.0,) * 7,
+    high=(1.0,) * 7,
+    mode="relative",
+    names=("dx", "dy", "dz", "drx", "dry", "drz", "gripper"),
+    gripper_index=6,
+    gripper_convention="-1 open, +1 close (only the sign is used; 0 leaves the fingers where they are)",
+    binary_gripper=True,
+    frame="world frame end-effector delta (OSC_POSE): translation x0.05 m, axis-angle rotation x0.5 rad per "
+    "unit, each clipped to [-1, 1] by the controller",
+)
+ROBOT_STATE_KEYS = (
+    "robot0_eef_pos", "robot0_eef_quat", "robot0_gripper_qpos", "robot0_gripper_qvel",
+    "robot0_joint_pos", "robot0_joint_vel", "robot0_joint_pos_cos", "robot0_joint_pos_sin",
+)
+
+
+def quat2axisangle(quat: np.ndarray) -> np.ndarray:
+    """robosuite's formula on an (x, y, z, w) quaternion, without sign canonicalisation (as openpi)."""
+    quat = np.asarray(quat, dtype=np.float64)
+    w = float(np.clip(quat[3], -1.0, 1.0))
+    den = np.sqrt(1.0 - w * w)
+    if np.isclose(den, 0.0):
+        return np.zeros(3)
+    return quat[:3] * 2.0 * np.arccos(w) / den
+
+
+def proprio_from_obs(raw: dict[str, Any]) -> np.ndarray:
+    return np.concatenate(
+        [raw["robot0_eef_pos"], quat2axisangle(raw["robot0_eef_quat"]), raw["robot0_gripper_qpos"]]
+    ).astype(np.float64)
+
+
+def flip_image(img: np.ndarray) -> np.ndarray:
+    return np.ascontiguousarray(img[::-1, ::-1])
+
+
+def _resize(img: np.ndarray, size: int) -> np.ndarray:
+    from PIL import Image  # bilinear, as openpi's resize_with_pad on square frames
+
+    return np.asarray(Image.fromarray(img).resize((size, size), resample=Image.BILINEAR))
+
+
+def _no_frame(shape):
+    def sensor(obs_cache):
+        return np.zeros(shape, dtype=np.uint8)
+
+    return sensor
+
+
+class LiberoEnv:
+    """The harness env. ``config.cameras`` picks among ``agentview``/``wrist`` (None = both, () = none,
+    which builds the scene without any GL context); ``config.image_size`` resizes the official render
+    (policy-side preprocessing, like openpi's 256 -> 224)."""
+
+    action_spec = ACTION_SPEC
+
+    def __init__(self, suite, config: EnvConfig):
+        self._opts = suite.options()
+        self.render_size = int(self._opts["image_size"])
+        cams = tuple(P.CAMERAS) if config.cameras is None else tuple(config.cameras)
+        aliases = {**{k: k for k in P.CAMERAS}, **{v: k for k, v in P.CAMERAS.items()}}
+        unknown = [c for c in cams if c not in aliases]
+        if unknown:
+            raise VlaBenchError(
+                f"libero: unknown camera(s) {unknown}; choose from {list(P.CAMERAS)} "
+                f"(robosuite names {list(P.CAMERAS.values())} work too)"
+            )
+        self.cameras = tuple(dict.fromkeys(aliases[c] for c in cams))
+        if config.depth:
+            raise VlaBenchError("libero: depth images are not part of the protocol and not supported yet")
+        size = config.image_size
+        if size is not None and (not isinstance(size, int) or not 16 <= size <= 1024):
+            raise VlaBenchError(f"libero: EnvConfig.image_size must be an integer in 16..1024, got {size!r}")
+        self.out_size = size or self.render_size
+        self.privileged = bool(config.privileged)
+        self._envs_mod, _ = import_libero_envs()
+        self._env = None
+        self._key: tuple[str, int] | None = None
+        self._spec: EpisodeSpec | None = None
+        self._steps = 0
+        self._done = False
+        self._success = False
+        self._success_step: int | None = None
+
+    # -- building -------------------------------------------------------------------------------
+    def _build(self, split: str, task_id: int) -> None:
+        self.close()
+        info = T.task(split, task_id)
+        kwargs = dict(
+            bddl_file_name=str(info.bddl_file),
+            camera_names=[P.CAMERAS[c] for c in self.cameras] or ["agentview"],
+            camera_heights=self.render_size,
+            camera_widths=self.render_size,
+            control_freq=P.CONTROL_FREQ,
+            controller=P.CONTROLLER,
+            hard_reset=self._opts["hard_reset"],
+        )
+        if self.cameras:
+            env = self._envs_mod.OffScreenRenderEnv(**kwargs)
+        else:  # physics only: no camera observables and no GL context at all
+            from libero.libero.envs.env_wrapper import ControlEnv
+
+            env = ControlEnv(**kwargs, use_camera_obs=False, has_offscreen_renderer=False)
+        if not self._opts["msaa"] and self.cameras:
+            self._disable_msaa(env.env)
+        self._env, self._key = env, (split, task_id)
+
+    @staticmethod
+    def _disable_msaa(inner) -> None:
+        from robosuite.utils.binding_utils import MjRenderContextOffscreen
+
+        original = inner._initialize_sim
+
+        def initialize_sim(xml_string=None):  # hard reset rebuilds the model: patch every new one
+            original(xml_string)
+            inner.sim.model._model.vis.quality.offsamples = 0
+
+        inner._initialize_sim = initialize_sim
+        inner.sim.model._model.vis.quality.offsamples = 0
+        MjRenderContextOffscreen(inner.sim, device_id=inner.render_gpu_device_id)  # replaces the old context
+
+    def _set_camera_stubs(self, on: bool) -> None:
+        """Skip rendering frames nobody sees (set_init_state, the first 9 wait steps) by swapping the camera
+        sensors for a blank one; the sampling schedule is untouched, so later frames are identical."""
+        inner = self._env.env
+        for cam in self.cameras:
+            name = f"{P.CAMERAS[cam]}_image"
+            obs = inner._observables[name]
+            if on:
+                self._real_sensors[name] = obs._sensor
+                inner.modify_observable(name, "sensor", _no_frame((self.render_size, self.render_size, 3)))
+            else:
+                inner.modify_observable(name, "sensor", self._real_sensors.pop(name))
+
+    # -- episode --------------------------------------------------------------------------------
+    def _check_spec(self, spec: EpisodeSpec) -> tuple[str, int, int]:
+        if spec.suite != "libero":
+            raise VlaBenchError(f"libero env got an episode of suite {spec.suite!r}")
+        if spec.split not in P.SPLITS:
+            raise VlaBenchError(f"libero: unknown split {spec.split!r}; choose one of: {', '.join(P.SPLITS)}")
+        init = spec.init_state or {}
+        task_id, k = init.get("task_id"), init.get("init_state_index")
+        for name, val in (("task_id", task_id), ("init_state_index", k)):
+            if not isinstance(val, int) or isinstance(val, bool):
+                raise VlaBenchError(f"libero episode {spec.episode_id}: init_state[{name!r}] must be an integer, got {val!r}")
+        T.task(spec.split, task_id)  # raises on a bad task id
+        n = len(T.init_states(spec.split, task_id))
+        if not 0 <= k < n:
+            raise VlaBenchError(
+                f"libero episode {spec.episode_id}: init_state_index {k} out of range; "
+                f"{spec.split} task {task_id} has init states 0..{n - 1}"
+            )
+        if spec.max_steps <= 0:
+            raise VlaBenchError(f"libero episode {spec.episode_id}: max_steps must be positive, got {spec.max_steps}")
+        return spec.split, task_id, k
+
+    def reset(self, episode: EpisodeSpec) -> Observation:
+        split, task_id, k = self._check_spec(episode)
+        if self._key != (split, task_id):
+            self._build(split, task_id)
+        env = self._env
+        env.seed(episode.seed)  # global numpy RNG, as upstream; placement is then overwritten by the init state
+        env.reset()
+        self._real_sensors: dict[str, Any] = {}
+        self._set_camera_stubs(True)
+        try:
+            env.set_init_state(T.init_states(split, task_id)[k])
+            for i in range(P.NUM_WAIT_STEPS):
+                if i == P.NUM_WAIT_STEPS - 1:
+                    self._set_camera_stubs(False)
+                raw, _, _, _ = env.step(list(P.DUMMY_ACTION))
+        finally:
+            if self._real_sensors:
+                self._set_camera_stubs(False)
+        self._spec, self._steps, self._done, self._success, self._success_step = episode, 0, False, False, None
+        return self._observation(raw)
+
+    def step(self, action: np.ndarray) -> StepResult:
+        if self._spec is None:
+            raise VlaBenchError("libero: step() called before reset()")
+        if self._done:
+            raise VlaBenchError("libero: step() called after the episode ended; call reset() first")
+        a = np.asarray(action, dtype=np.float64)
+        if a.shape != (7,) or not np.all(np.isfinite(a)):
+            raise VlaBenchError(f"libero: an action must be 7 finite floats, got shape {a.shape}")
+        raw, reward, done, _ = self._env.step(a)
+        self._steps += 1
+        success = bool(done)  # LIBERO sets done = check_success(); robosuite's own horizon (1000) is never reached
+        truncated = not success and self._steps >= self._spec.max_steps
+        self._done = success or truncated
+        if success:
+            self._success, self._success_step = True, self._steps
+        return StepResult(
+            obs=self._observation(raw), success=success, terminated=success, truncated=truncated,
+            subtasks_completed=int(success), info={"reward": float(reward)},
+        )
+
+    def summary(self) -> dict[str, Any]:
+        spec = self._spec
+        return {
+            "subtasks": [SubtaskResult(spec.task, self._success, self._steps)] if spec else [],
+            "metrics": {"steps_to_success": self._success_step},
+        }
+
+    def close(self) -> None:
+        if self._env is not None:
+            try:
+                self._env.close()
+            finally:
+                self._env, self._key = None, None
+
+    # -- observation ----------------------------------------------------------------------------
+    def _observation(self, raw: dict[str, Any]) -> Observation:
+        images = {}
+        for cam in self.cameras:
+            img = flip_image(raw[f"{P.CAMERAS[cam]}_image"])
+            images[cam] = _resize(img, self.out_size) if self.out_size != self.render_size else img
+        return Observation(
+            images=images,
+            proprio=proprio_from_obs(raw),
+            instruction=self._spec.instructions[0] if self._spec else "",
+            state={k: np.array(raw[k], dtype=np.float64) for k in ROBOT_STATE_KEYS if k in raw},
+            subtask=self._spec.task if self._spec else None,
+            step=self._steps,
+            privileged=self._privileged() if self.privileged else None,
+        )
+
+    def _privileged(self) -> dict[str, Any]:
+        """Ground truth for scripted experts. Quaternions are (x, y, z, w), like robosuite's observations."""
+        from vla_bench.suites.libero.privileged import privileged_state
+
+        return privileged_state(self._env.env)

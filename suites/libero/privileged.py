@@ -1,0 +1,85 @@
+"""Simulator ground truth for privileged (scripted) policies: object/fixture poses, region sites, joints, goal."""
+from __future__ import annotations
+
+from typing import Any
+
+import numpy as np
+
+
+def _xyzw(wxyz: np.ndarray) -> np.ndarray:
+    return np.array([wxyz[1], wxyz[2], wxyz[3], wxyz[0]], dtype=np.float64)
+
+
+_CORNERS = np.array([[i, j, k] for i in (-1, 1) for j in (-1, 1) for k in (-1, 1)], dtype=np.float64)
+
+
+def _subtree_geoms(m, root: int) -> np.ndarray:
+    inside = np.zeros(m.nbody, dtype=bool)
+    inside[root] = True
+    for b in range(root + 1, m.nbody):  # MuJoCo orders bodies parent-before-child
+        inside[b] = inside[m.body_parentid[b]]
+    collides = (m.geom_contype != 0) | (m.geom_conaffinity != 0)
+    return np.flatnonzero(inside[m.geom_bodyid] & collides)
+
+
+def world_aabb(m, d, root: int) -> np.ndarray:
+    """(2, 3) world-frame box [min, max] around the collision geoms of a body's subtree."""
+    pts = []
+    for g in _subtree_geoms(m, root):
+        centre, half = m.geom_aabb[g, :3], m.geom_aabb[g, 3:]
+        local = centre + _CORNERS * half
+        pts.append(d.geom_xpos[g] + local @ d.geom_xmat[g].reshape(3, 3).T)
+    if not pts:
+        p = d.xpos[root]
+        return np.stack([p, p])
+    pts = np.concatenate(pts)
+    return np.stack([pts.min(0), pts.max(0)])
+
+
+def privileged_state(env) -> dict[str, Any]:
+    """``env`` is LIBERO's inner robosuite env (``ControlEnv.env``)."""
+    sim, model = env.sim, env.sim.model
+    objects: dict[str, Any] = {}
+    for name, body_id in env.obj_body_id.items():
+        fixture = name in env.fixtures_dict
+        obj = env.fixtures_dict[name] if fixture else env.objects_dict[name]
+        entry = {
+            "pos": np.array(sim.data.body_xpos[body_id]),
+            "quat": _xyzw(sim.data.body_xquat[body_id]),
+            "is_fixture": fixture,
+            "aabb": world_aabb(model._model, sim.data._data, body_id),
+        }
+        joints = {}
+        for j in getattr(obj, "joints", []) or []:
+            try:
+                joints[j] = float(sim.data.qpos[model.get_joint_qpos_addr(j)])
+            except Exception:  # free joints have a 7-d address range; not needed here
+                pass
+        entry["joints"] = joints
+        objects[name] = entry
+    sites: dict[str, Any] = {}
+    for name, site in env.object_sites_dict.items():
+        try:
+            sid = model.site_name2id(name)
+        except Exception:
+            continue
+        sites[name] = {
+            "pos": np.array(sim.data.site_xpos[sid]),
+            "xmat": np.array(sim.data.site_xmat[sid]).reshape(3, 3),
+            "size": np.array(model.site_size[sid]),
+            "parent": getattr(site, "parent_name", None),
+        }
+    robot = env.robots[0]
+    left = sim.data.body_xpos[model.body_name2id("gripper0_leftfinger")]
+    right = sim.data.body_xpos[model.body_name2id("gripper0_rightfinger")]
+    axis = np.array(left - right)
+    return {
+        "objects": objects,
+        "sites": sites,
+        "goal": [list(g) for g in env.parsed_problem["goal_state"]],
+        "obj_of_interest": list(env.obj_of_interest),
+        "eef_pos": np.array(sim.data.site_xpos[robot.eef_site_id]),
+        "finger_axis": axis / (np.linalg.norm(axis) + 1e-9),
+        "finger_gap": float(np.linalg.norm(left - right)),
+        "success": bool(env._check_success()),
+    }
