@@ -51,7 +51,12 @@ eval: install-$(SUITE)
 	$(VENV)/bin/vla-bench eval --suite $(SUITE) --policy $(POLICY) --episodes $(EPISODES) \
 		--workers $(WORKERS) $(if $(SPLIT),--split $(SPLIT)) $(ARGS)
 
-test: install-all system
+# openpi-client (for the interop tests) pins numpy<2 but works with numpy 2: install it without its deps.
+$(VENV)/.stamp-testdeps: $(VENV)/.stamp-all
+	$(PIP) install -q --no-deps openpi-client==0.1.2
+	@touch $@
+
+test: install-all $(VENV)/.stamp-testdeps system
 	$(PY) -m pytest -q $(ARGS)
 
 bench: install-all system

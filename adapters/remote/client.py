@@ -176,7 +176,8 @@ class RemotePolicy(BasePolicy):
         headers = {"Authorization": f"Api-Key {self.api_key}"} if self.api_key else None
         try:
             ws = connect(self.url, compression=None, max_size=None, additional_headers=headers, proxy=None,
-                         open_timeout=min(10.0, self.connect_timeout) or None, close_timeout=1)
+                         open_timeout=min(10.0, self.connect_timeout) or None, close_timeout=1,
+                         **_LEGACY)
         except InvalidStatus as exc:
             status = exc.response.status_code
             if status in (401, 403):
@@ -250,6 +251,18 @@ class RemotePolicy(BasePolicy):
                 self._drop()
                 if time.monotonic() > deadline:
                     raise RemotePolicyError(f"{what}: lost the connection to {self.url}: {exc}") from exc
+
+
+def _legacy_flag() -> dict[str, bool]:
+    """websockets >= 15.1 wants ``legacy=True`` to keep ``connect()`` returning a plain connection."""
+    import inspect
+
+    from websockets.sync.client import connect
+
+    return {"legacy": True} if "legacy" in inspect.signature(connect).parameters else {}
+
+
+_LEGACY = _legacy_flag()
 
 
 def _image_hw(size: Any) -> tuple[int, int] | None:

@@ -198,6 +198,16 @@ def _assign(fields: dict[str, Any], target: str, key: str, value: Any) -> None:
                             "state/<name>, proprio, instruction, subtask, subtask_index, step")
 
 
+def check_target(target: str) -> str:
+    """Raise VlaBenchError unless ``target`` names an Observation field (server-side obs_map values)."""
+    group, _, name = target.partition("/")
+    if (group in ("images", "depth", "state") and name) or target in (
+            "proprio", "instruction", "subtask", "subtask_index", "step"):
+        return target
+    raise VlaBenchError(f"observation mapping target {target!r} is not one of images/<cam>, depth/<cam>, "
+                        "state/<name>, proprio, instruction, subtask, subtask_index, step")
+
+
 def _empty_fields() -> dict[str, Any]:
     return {"images": {}, "depth": {}, "state": {}, "proprio": np.zeros(0), "instruction": ""}
 

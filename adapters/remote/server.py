@@ -53,6 +53,8 @@ class PolicyServer:
         self.policy, self.host, self.port, self.api_key = policy, host, port, api_key or None
         self.action_spec = action_spec or P.LIBERO_ACTION_SPEC
         self.obs_map = dict(P.OPENPI_LIBERO_TO_OBS, **(obs_map or {}))
+        for target in self.obs_map.values():
+            P.check_target(target)
         config = getattr(policy, "config", None)
         self.metadata = P.plain(dict(metadata or {}))
         self.metadata["vla_bench"] = P.plain({

@@ -22,18 +22,21 @@ def _subtree_geoms(m, root: int) -> np.ndarray:
     return np.flatnonzero(inside[m.geom_bodyid] & collides)
 
 
-def world_aabb(m, d, root: int) -> np.ndarray:
-    """(2, 3) world-frame box [min, max] around the collision geoms of a body's subtree."""
+def geom_points(m, d, root: int) -> np.ndarray:
+    """World-frame corners of the local boxes of the collision geoms of a body's subtree."""
     pts = []
     for g in _subtree_geoms(m, root):
         centre, half = m.geom_aabb[g, :3], m.geom_aabb[g, 3:]
         local = centre + _CORNERS * half
         pts.append(d.geom_xpos[g] + local @ d.geom_xmat[g].reshape(3, 3).T)
-    if not pts:
-        p = d.xpos[root]
-        return np.stack([p, p])
-    pts = np.concatenate(pts)
-    return np.stack([pts.min(0), pts.max(0)])
+    return np.concatenate(pts) if pts else d.xpos[root][None].copy()
+
+
+def boxes(m, d, root: int) -> tuple[np.ndarray, np.ndarray]:
+    """(2, 3) [min, max] boxes around a body's collision geoms: world-aligned, and in the body's own frame."""
+    pts = geom_points(m, d, root)
+    local = (pts - d.xpos[root]) @ d.xmat[root].reshape(3, 3)
+    return np.stack([pts.min(0), pts.max(0)]), np.stack([local.min(0), local.max(0)])
 
 
 def privileged_state(env) -> dict[str, Any]:
@@ -43,11 +46,13 @@ def privileged_state(env) -> dict[str, Any]:
     for name, body_id in env.obj_body_id.items():
         fixture = name in env.fixtures_dict
         obj = env.fixtures_dict[name] if fixture else env.objects_dict[name]
+        aabb, local_aabb = boxes(model._model, sim.data._data, body_id)
         entry = {
             "pos": np.array(sim.data.body_xpos[body_id]),
             "quat": _xyzw(sim.data.body_xquat[body_id]),
             "is_fixture": fixture,
-            "aabb": world_aabb(model._model, sim.data._data, body_id),
+            "aabb": aabb,
+            "local_aabb": local_aabb,
         }
         joints = {}
         for j in getattr(obj, "joints", []) or []:

@@ -105,7 +105,7 @@ class SimplerSuite:
             "episodes_per_task": {k: self.episodes_per_task(k) for k in TASKS},
             "episode_ids": "0..n-1 per task; ManiSkill layout = ((id mod P*Q) // Q, id mod Q)",
             "seed": "seed = episode id (SimplerEnv maniskill3 script with --seed 0, one env)",
-            "control_freq_hz": 5, "sim_freq_hz": 500, "sim_backend": "physx_cpu", "num_envs": 1,
+            "control_hz": 5, "sim_hz": 500, "sim_backend": "physx_cpu", "num_envs": 1,
             "control_mode": CONTROL_MODE, "obs_mode": "rgb+segmentation",
             "camera": CAMERA, "image_size": [480, 640], "rgb_overlay_mode": "background",
             "success": {"final": "env success flag at the last step; the episode runs to its step limit",

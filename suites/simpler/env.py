@@ -225,6 +225,9 @@ class SimplerEpisodeEnv:
             "source_pose": _pose7(src.pose), "target_pose": _pose7(tgt.pose),  # world, p + q (w, x, y, z)
             "source_bbox": u.episode_source_obj_bbox_world.cpu().numpy().astype(np.float64),
             "target_bbox": u.episode_target_obj_bbox_world.cpu().numpy().astype(np.float64),
+            # bbox extents in the object's own frame (model database bbox x scale)
+            "source_size": u.episode_model_bbox_sizes[u.source_obj_name].cpu().numpy().astype(np.float64),
+            "target_size": u.episode_model_bbox_sizes[u.target_obj_name].cpu().numpy().astype(np.float64),
             "base_pose": _pose7(u.agent.robot.pose),
             "tcp_pose": state["ee_pose_world"], "tcp_pose_base": state["ee_pose_base"],
             "target_tcp_pose_base": state["target_ee_pose_base"],

@@ -1,0 +1,119 @@
+"""What every decoder shares: the prefix (optionally KV-cached once), shifted predictions for a window,
+and the decoding-space restriction (image positions -> image ids, action positions -> action ids + EOA)."""
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import torch
+
+from vla_bench.adapters.udvla.backbone import Backbone, cache_length, crop_cache, new_cache
+from vla_bench.adapters.udvla.layout import TokenLayout
+from vla_bench.adapters.udvla.masks import build_allowed, token_levels
+
+IMAGE, ACTION, FIXED = 0, 1, -1
+
+
+@dataclass
+class DecodeResult:
+    """``window``: the final gen window (MASK after the first EOA). ``positions``: gen positions decided,
+    up to and including the first EOA (L when there is none). ``forwards``: model calls after the prefill."""
+
+    window: torch.Tensor
+    positions: int
+    forwards: int
+    seconds: float = 0.0
+    info: dict = field(default_factory=dict)
+
+
+def id_sets(layout: TokenLayout, extra_action_id: bool = False) -> tuple[torch.Tensor, torch.Tensor]:
+    """Allowed ids: image = codes + IMG + EOF + header characters; action = V_a action ids + EOA
+    (``extra_action_id``: the released code's V_a+1 ids, one below the range)."""
+    image = torch.cat([torch.arange(layout.code_start, layout.vocab_size),
+                       torch.tensor([layout.IMG, layout.EOF, *layout.header_ids()])])
+    lo, hi = layout.action_id_range
+    action = torch.cat([torch.arange(lo - (1 if extra_action_id else 0), hi + 1), torch.tensor([layout.EOA])])
+    return torch.unique(image), torch.unique(action)
+
+
+def window_kinds(window: torch.Tensor, layout: TokenLayout) -> torch.Tensor:
+    """Per position of an init window: IMAGE / ACTION for positions to generate, FIXED for pre-filled ones."""
+    kinds = torch.full_like(window, FIXED)
+    boa = (window == layout.BOA).nonzero()
+    start_a = int(boa[0]) if len(boa) else len(window)
+    masked = window == layout.MASK
+    kinds[:start_a][masked[:start_a]] = IMAGE
+    kinds[start_a:][masked[start_a:]] = ACTION
+    return kinds
+
+
+def first_eoa(window: torch.Tensor, layout: TokenLayout) -> int | None:
+    hit = (window == layout.EOA).nonzero()
+    return int(hit[0]) if len(hit) else None
+
+
+class PrefixContext:
+    """Runs windows after a fixed prefix. With ``use_cache`` the prefix is computed once and its KV cache
+    is reused (cropped back after every window); without it the whole sequence is recomputed."""
+
+    def __init__(self, backbone: Backbone, prefix: torch.Tensor, rule: str, use_cache: bool = True,
+                 extra_action_id: bool = False) -> None:
+        self.bb, self.layout, self.rule, self.use_cache = backbone, backbone.layout, rule, use_cache
+        self.prefix = prefix.to(backbone.device).long()
+        self.image_ids, self.action_ids = (s.to(backbone.device) for s in id_sets(self.layout, extra_action_id))
+        self.cache = None
+        self.forwards = 0
+        if use_cache:
+            self.cache = new_cache(backbone.lm)
+            self.last_hidden = self._run(self.prefix, 0)[:, -1:]
+
+    @property
+    def P(self) -> int:
+        return len(self.prefix)
+
+    def _allowed(self, full: torch.Tensor, start: int) -> torch.Tensor:
+        seg = full[start:][None]
+        levels = token_levels(full, self.layout)[start:][None] if self.rule == "token_level" else None
+        return build_allowed(self.rule, seg, self.layout, past_len=start, levels=levels)
+
+    def _run(self, ids: torch.Tensor, past: int) -> torch.Tensor:
+        full = torch.cat([self.prefix[:past], ids]) if past else ids
+        return self.bb.hidden(ids[None], self._allowed(full, past), cache=self.cache, start=past)
+
+    def predict(self, window: torch.Tensor, keep: bool = False) -> torch.Tensor:
+        """Hidden states [L, H] that predict each window position (shift: position j from j-1).
+        ``keep`` leaves the window in the cache (it becomes part of the prefix, see ``extend``)."""
+        window = window.to(self.prefix.device)
+        self.forwards += 1
+        if self.use_cache:
+            h = self._run(window, self.P)
+            if not keep:
+                crop_cache(self.cache, self.P)
+            out = torch.cat([self.last_hidden, h[:, :-1]], dim=1)[0]
+            self._last_window_hidden = h[:, -1:]
+            return out
+        full = torch.cat([self.prefix, window])
+        h = self.bb.hidden(full[None], self._allowed(full, 0), cache=None, start=0)
+        self._last_window_hidden = h[:, -1:]
+        return h[0, self.P - 1:self.P + len(window) - 1]
+
+    def extend(self, ids: torch.Tensor, already_cached: bool = False) -> None:
+        """Append ids to the prefix (ID's action phase, Jacobi/AR acceptance)."""
+        ids = ids.to(self.prefix.device).long()
+        if self.use_cache and not already_cached:
+            self.forwards += 1
+            h = self._run(ids, self.P)
+            self._last_window_hidden = h[:, -1:]
+        if self.use_cache:
+            self.last_hidden = self._last_window_hidden
+        self.prefix = torch.cat([self.prefix, ids])
+        if self.use_cache:
+            assert cache_length(self.cache) == self.P
+
+    def next_hidden(self) -> torch.Tensor:
+        """Hidden state [H] after the last window run (predicts the token after it)."""
+        return self._last_window_hidden[0, 0]
+
+    def restricted_logits(self, hidden: torch.Tensor, kind: int) -> tuple[torch.Tensor, torch.Tensor]:
+        """(logits over the allowed ids of ``kind``, the ids) for hidden rows [n, H]."""
+        ids = self.image_ids if kind == IMAGE else self.action_ids
+        return self.bb.project(hidden, ids), ids

@@ -1,0 +1,106 @@
+"""The decoding-ablation baselines on the same model and window (spec section 5): autoregressive with KV
+cache, Jacobi parallel decoding, and independent diffusion (images first, then actions).
+
+AR and Jacobi are greedy with the decoding-space restriction; pre-filled positions (BOI/EOI/BOA) are
+forced. ``stop_at_eoa=False`` makes them fill the whole window (equal work for speed comparisons).
+"""
+from __future__ import annotations
+
+import time
+
+import torch
+
+from vla_bench.adapters.udvla.backbone import crop_cache
+from vla_bench.adapters.udvla.context import ACTION, FIXED, IMAGE, DecodeResult, PrefixContext, window_kinds
+from vla_bench.adapters.udvla.jd3p import jd3p_decode
+
+
+def _greedy(ctx: PrefixContext, hidden: torch.Tensor, kind: int) -> int:
+    logits, ids = ctx.restricted_logits(hidden[None], IMAGE if kind == IMAGE else ACTION)
+    return int(ids[logits[0].argmax()])
+
+
+@torch.no_grad()
+def ar_decode(ctx: PrefixContext, window: torch.Tensor, stop_at_eoa: bool = True) -> DecodeResult:
+    """One token per forward, prefix and accepted tokens in the KV cache (ctx needs use_cache)."""
+    if not ctx.use_cache:
+        raise ValueError("ar_decode needs a PrefixContext with use_cache=True")
+    t0, fw0, lay = time.perf_counter(), ctx.forwards, ctx.layout
+    init = window.long().cpu()
+    kinds = window_kinds(init, lay)
+    out = torch.full_like(init, lay.MASK)
+    hidden = ctx.last_hidden[0, 0]
+    n = len(init)
+    for j in range(len(init)):
+        tok = int(init[j]) if kinds[j] == FIXED else _greedy(ctx, hidden, int(kinds[j]))
+        out[j] = tok
+        if stop_at_eoa and kinds[j] == ACTION and tok == lay.EOA:
+            n = j + 1
+            break
+        if j + 1 < len(init):
+            ctx.extend(torch.tensor([tok]))
+            hidden = ctx.next_hidden()
+    return DecodeResult(out, n, ctx.forwards - fw0, time.perf_counter() - t0, {"decoder": "ar"})
+
+
+@torch.no_grad()
+def jacobi_decode(ctx: PrefixContext, window: torch.Tensor, block: int = 16, max_iter: int = 16,
+                  seed: int = 0, stop_at_eoa: bool = True) -> DecodeResult:
+    """PD-VLA style: guess a block, refine all of it in one causal forward until a fixed point, accept it."""
+    if not ctx.use_cache:
+        raise ValueError("jacobi_decode needs a PrefixContext with use_cache=True")
+    t0, fw0, lay = time.perf_counter(), ctx.forwards, ctx.layout
+    init = window.long().cpu()
+    kinds = window_kinds(init, lay)
+    g = torch.Generator().manual_seed(seed)
+    out = torch.full_like(init, lay.MASK)
+    L, pos, n_done = len(init), 0, len(init)
+    first_hidden = ctx.last_hidden[0, 0]
+    while pos < L:
+        n = min(block, L - pos)
+        kk = kinds[pos:pos + n]
+        fixed = kk == FIXED
+        first = int(init[pos]) if fixed[0] else _greedy(ctx, first_hidden, int(kk[0]))
+        seen = ctx.prefix.cpu()
+        guess = seen[torch.randint(len(seen), (n,), generator=g)]  # guesses from tokens already present
+        guess[0] = first
+        guess[fixed] = init[pos:pos + n][fixed]
+        cur, converged = guess, False
+        for _ in range(max_iter):
+            h = ctx.predict(cur, keep=True)  # rows 1..n-1 predict window positions 1..n-1
+            new = cur.clone()
+            for i in range(1, n):
+                if not fixed[i]:
+                    new[i] = _greedy(ctx, h[i], int(kk[i]))
+            if torch.equal(new, cur):
+                converged = True
+                break
+            crop_cache(ctx.cache, ctx.P)
+            cur = new
+        ctx.extend(cur, already_cached=converged)
+        first_hidden = ctx.next_hidden()
+        out[pos:pos + n] = cur
+        if stop_at_eoa:
+            eoa = ((cur == lay.EOA) & (kk == ACTION)).nonzero()
+            if len(eoa):
+                n_done = pos + int(eoa[0]) + 1
+                out[n_done:] = lay.MASK
+                break
+        pos += n
+    return DecodeResult(out, n_done, ctx.forwards - fw0, time.perf_counter() - t0, {"decoder": "jacobi"})
+
+
+@torch.no_grad()
+def id_decode(ctx: PrefixContext, window: torch.Tensor, image_steps: int = 16, action_steps: int = 8,
+              seed: int = 42, temperature: float = 1.0, variant: str = "paper") -> DecodeResult:
+    """Independent diffusion: denoise the image part alone, append it to the prefix, then the actions."""
+    t0, fw0, lay = time.perf_counter(), ctx.forwards, ctx.layout
+    window = window.long().cpu()
+    boa = int((window == lay.BOA).nonzero()[0])
+    img = jd3p_decode(ctx, window[:boa], steps=image_steps, seed=seed, temperature=temperature, variant=variant)
+    ctx.extend(img.window)
+    act = jd3p_decode(ctx, window[boa:], steps=action_steps, seed=seed + 1, temperature=temperature,
+                      variant=variant, eoa_freeze=True)
+    out = torch.cat([img.window, act.window])
+    return DecodeResult(out, boa + act.positions, ctx.forwards - fw0, time.perf_counter() - t0,
+                        {"decoder": "id", "image_steps": image_steps, "action_steps": action_steps})

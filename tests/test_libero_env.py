@@ -1,0 +1,125 @@
+"""Real LIBERO rollouts (robosuite/MuJoCo, EGL or OSMesa on CPU): rendering, protocol limits, the expert."""
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+import pytest
+
+pytest.importorskip("robosuite")
+pytest.importorskip("libero.libero.benchmark")
+pytestmark = pytest.mark.libero
+
+from vla_bench.registry import make_policy, make_suite  # noqa: E402
+from vla_bench.suite import EnvConfig  # noqa: E402
+from vla_bench.types import VlaBenchError  # noqa: E402
+
+
+@pytest.fixture(scope="module")
+def suite():
+    return make_suite("libero")
+
+
+@pytest.fixture(scope="module")
+def spec(suite):
+    return suite.episodes("libero_spatial")[0]
+
+
+def test_smoke_rollout_renders_both_cameras(suite, spec):
+    env = suite.make_env(EnvConfig())  # official: both cameras, 256 px
+    try:
+        obs = env.reset(spec)
+        assert set(obs.images) == {"agentview", "wrist"}
+        assert obs.instruction == spec.instructions[0] and obs.step == 0
+        assert obs.proprio.shape == (8,) and obs.privileged is None
+        assert np.allclose(obs.proprio[:3], obs.state["robot0_eef_pos"])
+        assert np.allclose(obs.proprio[6:], obs.state["robot0_gripper_qpos"])
+        first = {k: v.copy() for k, v in obs.images.items()}
+        for cam, img in obs.images.items():
+            assert img.shape == (256, 256, 3) and img.dtype == np.uint8
+            assert img.std() > 10, f"{cam} looks blank"
+        assert not np.array_equal(obs.images["agentview"], obs.images["wrist"])
+        action = np.array([0.6, 0.0, -0.5, 0.0, 0.0, 0.0, 1.0])
+        for i in range(24):
+            res = env.step(action)
+            assert not res.done and not res.success and res.obs.step == i + 1
+        moved = res.obs.state["robot0_eef_pos"] - obs.state["robot0_eef_pos"]
+        assert moved[0] > 0.05 and moved[2] < -0.03, moved
+        assert res.obs.state["robot0_gripper_qpos"][0] < 0.01  # closed by the +1 command
+        assert np.abs(res.obs.images["wrist"].astype(int) - first["wrist"]).mean() > 3
+        summary = env.summary()
+        assert summary["subtasks"][0].success is False and summary["subtasks"][0].steps == 24
+    finally:
+        env.close()
+
+
+def test_frames_match_the_bare_libero_loop_flipped(suite, spec):
+    """Same pixels and state as upstream's own loop (seed, reset, set_init_state, 10 no-ops), flipped 180."""
+    from libero.libero.envs import OffScreenRenderEnv
+
+    from vla_bench.suites.libero import tasks as T
+
+    small = make_suite("libero", image_size=96)
+    env = small.make_env(EnvConfig(cameras=("agentview",)))
+    bare = OffScreenRenderEnv(bddl_file_name=str(T.task("libero_spatial", 0).bddl_file),
+                              camera_heights=96, camera_widths=96, camera_names=["agentview"])
+    try:
+        obs = env.reset(spec)
+        bare.seed(7)
+        bare.reset()
+        raw = bare.set_init_state(T.init_states("libero_spatial", 0)[0])
+        for _ in range(10):
+            raw, _, _, _ = bare.step([0, 0, 0, 0, 0, 0, -1])
+        assert np.array_equal(obs.images["agentview"], raw["agentview_image"][::-1, ::-1])
+        assert np.allclose(obs.state["robot0_joint_pos"], raw["robot0_joint_pos"])
+        a = [0.3, -0.2, 0.1, 0.0, 0.1, 0.0, 1.0]
+        for _ in range(3):
+            obs = env.step(np.array(a)).obs
+            raw, _, _, _ = bare.step(a)
+        assert np.array_equal(obs.images["agentview"], raw["agentview_image"][::-1, ::-1])
+        assert np.allclose(obs.state["robot0_eef_pos"], raw["robot0_eef_pos"])
+    finally:
+        env.close()
+        bare.close()
+
+
+def test_expert_solves_a_pick_and_place_task_and_limits_hold(suite, spec):
+    env = suite.make_env(EnvConfig(cameras=(), privileged=True))
+    policy = make_policy("libero-expert")
+    assert policy.privileged and policy.cameras == ()
+    try:
+        obs = env.reset(spec)
+        assert obs.images == {} and obs.privileged["goal"] == [["on", "akita_black_bowl_1", "plate_1"]]
+        policy.reset(spec, env.action_spec)
+        for _ in range(spec.max_steps):
+            res = env.step(env.action_spec.validate(policy.act(obs))[0])
+            obs = res.obs
+            if res.done:
+                break
+        assert res.success and res.terminated and not res.truncated
+        assert obs.privileged["success"]
+        assert env.summary()["metrics"]["steps_to_success"] == obs.step <= spec.max_steps
+        with pytest.raises(VlaBenchError, match="after the episode ended"):
+            env.step(np.zeros(7))
+
+        short = dataclasses.replace(spec, max_steps=3)  # step limit -> truncated, not success
+        env.reset(short)
+        flags = [env.step(np.array([0, 0, 0, 0, 0, 0, -1.0])) for _ in range(3)]
+        assert [r.truncated for r in flags] == [False, False, True] and not any(r.success for r in flags)
+    finally:
+        env.close()
+
+
+def test_expert_refuses_goals_it_cannot_do(suite):
+    drawer = suite.episodes("libero_goal")[0]  # open the middle drawer
+    env = suite.make_env(EnvConfig(cameras=(), privileged=True))
+    try:
+        obs = env.reset(drawer)
+        policy = make_policy("libero-expert")
+        policy.reset(drawer, env.action_spec)
+        with pytest.raises(VlaBenchError, match="cannot do the goal"):
+            policy.act(obs)
+        with pytest.raises(VlaBenchError, match="privileged"):
+            policy.act(dataclasses.replace(obs, privileged=None))
+    finally:
+        env.close()
