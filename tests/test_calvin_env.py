@@ -115,6 +115,15 @@ def test_rollout_with_cameras(suite, episodes):
         assert res.obs.proprio[14] == -1  # the gripper float is binarised
     finally:
         env.close()
+    sim = CalvinSim("D", cameras=())  # rendering must not perturb physics (spec §7.3)
+    try:
+        sim.reset(episodes[1].init_state["robot_obs"], episodes[1].init_state["scene_obs"])
+        for _ in range(6):
+            o = sim.step(np.array([1, 0, -1, 0, 0, 0, -1.0]), render=False)
+        assert o["robot_obs"].tolist() == res.obs.proprio.tolist()
+        assert o["scene_obs"].tolist() == res.obs.state["scene_obs"].tolist()
+    finally:
+        sim.close()
 
 
 def test_state_only_privileged_channel(state_env, episodes):

@@ -1,10 +1,13 @@
 """Real SimplerEnv (ManiSkill3 / SAPIEN on lavapipe) rollouts: overlay images, step limits, the expert."""
 from __future__ import annotations
 
+import importlib.util
+
 import numpy as np
 import pytest
 
-pytest.importorskip("mani_skill")
+if importlib.util.find_spec("mani_skill") is None:  # not imported here: the suite sets MS_ASSET_DIR first
+    pytest.skip("mani_skill (the simpler extra) is not installed", allow_module_level=True)
 
 from vla_bench.registry import make_policy, make_suite  # noqa: E402
 from vla_bench.runner import Job, run_episode  # noqa: E402
@@ -58,7 +61,7 @@ def test_rgb_smoke_rollout_every_task(suite, first_episodes):
             # green screen: most pixels are the real photo, the robot and kept objects are rendered on top
             photo = _overlay_photo(env.asset_dir, TASKS[task].scene)
             same = (np.abs(img.astype(int) - photo).sum(-1) == 0).mean()
-            assert 0.5 < same < 0.99, f"{task}: {same:.3f} of the pixels equal the overlay photo"
+            assert 0.8 < same < 0.99, f"{task}: {same:.3f} of the pixels equal the overlay photo"
             first_frames[task] = img
             for _ in range(3):
                 res = env.step(np.array([0.0, 0.0, 0.01, 0.0, 0.0, 0.0, 1.0]))

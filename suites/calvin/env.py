@@ -17,7 +17,8 @@ asked for. With ``EnvConfig(privileged=True)``, ``obs.privileged`` holds (for sc
   index, state, limits}, uids, thresholds (button/switch), scene, plus subtask, subtask_index,
   subtask_step, subtask_start_info.
 The env object also exposes ``sim`` (``CalvinSim``: ``tcp_pose()``, ``target_pose()``, ``link_pose(name)``,
-``link_aabb(name)``, ``get_info()``, ``privileged()``) and ``tcp_pose()`` directly.
+``link_aabb(name)``, ``get_info()``, ``privileged()``), ``tcp_pose()``, ``last_info`` and ``start_info``
+(the info at the start of the current subtask).
 """
 from __future__ import annotations
 
@@ -159,6 +160,11 @@ class CalvinEpisodeEnv:
     def tcp_pose(self) -> tuple[np.ndarray, np.ndarray]:
         """Measured TCP position (3,) and quaternion xyzw (4,)."""
         return self.sim.tcp_pose()
+
+    @property
+    def last_info(self) -> dict:
+        """The upstream info dict after the last reset/step (what the oracle compared)."""
+        return self._info
 
     def close(self) -> None:
         self.sim.close()

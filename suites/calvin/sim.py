@@ -140,10 +140,10 @@ class CalvinSim:
                                jointType=pb.JOINT_GEAR, jointAxis=[1, 0, 0],
                                parentFramePosition=[0, 0, 0], childFramePosition=[0, 0, 0])
         p.changeConstraint(c, gearRatio=-1, erp=0.1, maxForce=50)
-        n = p.getNumJoints(self.robot)
+        if p.getNumJoints(self.robot) != 16:
+            raise VlaBenchError("franka_panda/panda_longer_finger.urdf is not the pinned CALVIN robot (16 joints)")
         self.ll, self.ul, self.jr = [-7] * 9, [7] * 9, [7] * 9
         self.rp = self.initial_joints + [0.04, 0.04]
-        assert n == 16, n
         self.gripper_action = 1
         self._reset_robot(None)
 

@@ -20,7 +20,8 @@ from vla_bench.types import ActionSpec, EpisodeSpec, Observation, VlaBenchError
 POS_SCALE, ROT_SCALE = 0.05, 0.5  # OSC_POSE: metres / radians per action unit
 OPEN, CLOSE = -1.0, 1.0
 MAX_OPENING = 0.075  # usable finger opening of the Panda gripper (m)
-CLOSED_ON_NOTHING = 0.003  # finger joint gap (m) below which the hand holds nothing
+CLOSED_ON_NOTHING = 0.003
+MAX_ATTEMPTS = 4  # finger joint gap (m) below which the hand holds nothing
 DOWN = np.array([0.0, 0.0, -1.0])
 
 
@@ -104,11 +105,19 @@ class LiberoExpertPolicy(BasePolicy):
         centre = (lo + hi) / 2
         height = hi[2] - lo[2]
         if min(extent[0], extent[1]) > MAX_OPENING:  # wide and round (bowls): pinch the rim
-            axis = current
+            # retries try the wall a quarter turn round, then the opposite sides (walls of a drawer, ...)
+            inside = any(f["is_fixture"] and np.all(centre > f["aabb"][0]) and np.all(centre < f["aabb"][1])
+                         for f in p["objects"].values())  # in a drawer: its front and the cabinet block one axis
+            turn, flip = [(0, 1), (1, 1), (0, -1), (1, -1)][(self.attempts + int(inside)) % 4]
+            axis = current if not turn else np.array([-current[1], current[0], 0.0])
             radius = 0.5 * min(extent[0], extent[1]) - 0.012
-            side = self._clear_side(p, centre, axis, radius)
-            point = centre + side * radius * axis
-            point[2] = hi[2] - 0.015
+            side = flip * self._clear_side(p, centre, axis, radius)
+            # in the bowl's own frame, so a tilted bowl (e.g. resting on a ramekin) is pinched at its wall
+            u = body.T @ np.array([axis[0], axis[1], 0.0])
+            u[2] = 0.0
+            u /= np.linalg.norm(u) + 1e-9
+            local = np.array([(llo[0] + lhi[0]) / 2, (llo[1] + lhi[1]) / 2, lhi[2] - 0.015]) + side * radius * u
+            point = np.asarray(o["pos"]) + body @ local
         else:  # close across the narrower horizontal side of the object's own box
             short = 0 if extent[0] <= extent[1] else 1
             axis = body[:, short]
@@ -173,7 +182,11 @@ class LiberoExpertPolicy(BasePolicy):
                 self._set("descend")
             return self._move(eef, rot, above, g["axis"], OPEN)
         if self.phase == "descend":
-            if np.linalg.norm(g["point"] - eef) < 0.008 or self.t_phase > 40:
+            g.setdefault("z_hist", []).append(eef[2])
+            stalled = len(g["z_hist"]) > 8 and g["z_hist"][-8] - eef[2] < 0.004
+            if stalled and eef[2] - g["point"][2] > 0.015:  # resting on something: try another grasp
+                return self._retry(eef, rot)
+            if np.linalg.norm(g["point"] - eef) < 0.008 or self.t_phase > 40 or stalled:
                 self._set("close")
             return self._move(eef, rot, g["point"], g["axis"], OPEN, max_speed=0.6)
         if self.phase == "close":
@@ -208,7 +221,7 @@ class LiberoExpertPolicy(BasePolicy):
             target = np.array([over[0], over[1], min(release_z, lift_z)])
             if abs(bottom - (clear + 0.02)) < 0.008 or self.t_phase > 40:
                 self._set("release")
-            return self._move(eef, rot, target, g["axis"], CLOSE, max_speed=0.5)
+            return self._move(eef, rot, target, g["axis"], CLOSE)
         if self.phase == "release":
             if self.t_phase >= 10:
                 self._set("retreat")
@@ -217,7 +230,7 @@ class LiberoExpertPolicy(BasePolicy):
         if self.t_phase > 15 and not p["success"]:
             self.grasp = {}
             self.attempts += 1
-            self._set("align" if self.attempts < 3 else "hold")
+            self._set("align" if self.attempts < MAX_ATTEMPTS else "hold")
         return self._move(eef, rot, eef + np.array([0, 0, 0.1]), g.get("axis", rot[:, 1]), OPEN)
 
     def _holding(self, p, eef) -> bool:
@@ -227,5 +240,5 @@ class LiberoExpertPolicy(BasePolicy):
     def _retry(self, eef, rot) -> np.ndarray:
         self.attempts += 1
         self.grasp = {}
-        self._set("align" if self.attempts < 3 else "hold")
+        self._set("align" if self.attempts < MAX_ATTEMPTS else "hold")
         return self._move(eef, rot, eef + np.array([0, 0, 0.05]), rot[:, 1], OPEN)

@@ -100,7 +100,7 @@ def use_asset_dir() -> Path:
     import sys
 
     ms = sys.modules.get("mani_skill")
-    if ms is not None and Path(ms.ASSET_DIR).resolve() != folder.resolve():
+    if ms is not None and Path(ms.ASSET_DIR).resolve() != (folder / "data").resolve():
         raise VlaBenchError(
             f"mani_skill was imported before the simpler suite set MS_ASSET_DIR (it reads {ms.ASSET_DIR}, the suite "
             f"resolved {folder}); ManiSkill fixes its asset paths at import. Create the suite's env before importing "
