@@ -82,13 +82,13 @@ def test_expert_succeeds_and_zero_policy_fails(suite, physics_env):
     res = run_episode(physics_env, make_policy("simpler-expert"), spec, job)
     assert res.error is None, res.error
     assert res.success and res.steps == spec.max_steps  # the official protocol runs to the step limit
-    assert res.metrics["is_src_obj_grasped"] and res.metrics["src_on_target_final"]
+    assert res.metrics["grasped"] and res.metrics["src_on_target_final"]
     assert res.metrics["first_success_step"] < spec.max_steps
 
     zero = run_episode(physics_env, make_policy("zero"), spec, job)
     assert zero.error is None, zero.error
     assert not zero.success and zero.steps == spec.max_steps
-    assert not zero.metrics["is_src_obj_grasped"]
+    assert not zero.metrics["grasped"]
 
 
 def test_privileged_state_and_bad_episodes(suite, physics_env):

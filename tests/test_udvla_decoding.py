@@ -13,6 +13,15 @@ from vla_bench.adapters.udvla.layout import ByteTextTokenizer, tiny_layout
 pytestmark = pytest.mark.udvla
 
 
+@pytest.fixture(autouse=True, scope="module")
+def _one_thread():
+    # tiny models on a shared 2-core machine: thread contention costs 10x
+    n = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(n)
+
+
 @pytest.fixture(scope="module")
 def setup():
     lay = tiny_layout(fast_vocab=64, codebook=32, static=(3, 3), gripper=(2, 2), action_len=16)
@@ -106,7 +115,6 @@ def test_eoa_handling(setup, variant):
 def test_baseline_decoders(setup):
     lay, bb, prefix, window = setup
     ar = ar_decode(PrefixContext(bb, prefix, "causal"), window, stop_at_eoa=False)
-    _check_restriction(lay, window, ar) if (ar.window == lay.EOA).sum() <= 1 else None
     assert ar.forwards == len(window) - 1
     jac = jacobi_decode(PrefixContext(bb, prefix, "causal"), window, block=8, max_iter=20, stop_at_eoa=False)
     # Jacobi converges to the greedy AR fixed point

@@ -114,7 +114,7 @@ class UDVLAPolicy(BasePolicy):
             views = None if self.suite_key != "simpler" else (("static", 25, 25),)
             self.backbone, _ = load_released(folder, action_len=action_len or (72 if views else 70),
                                              fast_vocab=self.fast.vocab_size, views=views, device=self.device)
-            self.kind = "released"
+            self.kind, self.vq = "released", None
         if self.vq is None:
             if vq is None:
                 raise VlaBenchError("udvla: this checkpoint has no image tokenizer; pass vq=<local folder of an "

@@ -24,7 +24,8 @@ ACTION_SPEC = ActionSpec(
     mode="relative",
     names=("dx", "dy", "dz", "drx", "dry", "drz", "gripper"),
     gripper_index=6,
-    gripper_convention="-1 open, +1 close (only the sign is used; 0 leaves the fingers where they are)",
+    gripper_convention="-1 open, +1 close (only the sign is used: each step moves the finger command 0.25 of the "
+    "full stroke that way; 0 keeps the command where it is)",
     binary_gripper=True,
     frame="world frame end-effector delta (OSC_POSE): translation x0.05 m, axis-angle rotation x0.5 rad per "
     "unit, each clipped to [-1, 1] by the controller",

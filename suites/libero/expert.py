@@ -18,7 +18,8 @@ from vla_bench.policy import BasePolicy
 from vla_bench.types import ActionSpec, EpisodeSpec, Observation, VlaBenchError
 
 POS_SCALE, ROT_SCALE = 0.05, 0.5  # OSC_POSE: metres / radians per action unit
-OPEN, CLOSE = -1.0, 1.0
+OPEN, CLOSE, HOLD = -1.0, 1.0, 0.0  # HOLD: the finger command stays where it is
+PRECLOSE_STEPS = 5  # finger command -1 -> +0.25: fingertips settle about 5 cm apart
 MAX_OPENING = 0.075  # usable finger opening of the Panda gripper (m)
 CLOSED_ON_NOTHING = 0.003
 MAX_ATTEMPTS = 4  # finger joint gap (m) below which the hand holds nothing
@@ -37,6 +38,14 @@ def plan_for(goal: list[list[str]]) -> Plan | None:
         return None
     rel, obj, dest = goal[0]
     return Plan(obj=obj, dest=dest, relation=rel)
+
+
+def above_point(g: dict, eef: np.ndarray | None = None) -> np.ndarray:
+    if "above" not in g:
+        above = g["point"] + np.array([0, 0, 0.08])
+        above[2] = max(above[2], min(eef[2], g["point"][2] + 0.2))
+        g["above"] = above
+    return g["above"]
 
 
 def _hand_rotation(finger_axis: np.ndarray) -> np.ndarray:
@@ -110,7 +119,7 @@ class LiberoExpertPolicy(BasePolicy):
                          for f in p["objects"].values())  # in a drawer: its front and the cabinet block one axis
             turn, flip = [(0, 1), (1, 1), (0, -1), (1, -1)][(self.attempts + int(inside)) % 4]
             axis = current if not turn else np.array([-current[1], current[0], 0.0])
-            radius = 0.5 * min(extent[0], extent[1]) - 0.012
+            radius = 0.5 * min(extent[0], extent[1]) - 0.004  # about the middle of the wall
             side = flip * self._clear_side(p, centre, axis, radius)
             # in the bowl's own frame, so a tilted bowl (e.g. resting on a ramekin) is pinched at its wall
             u = body.T @ np.array([axis[0], axis[1], 0.0])
@@ -118,6 +127,7 @@ class LiberoExpertPolicy(BasePolicy):
             u /= np.linalg.norm(u) + 1e-9
             local = np.array([(llo[0] + lhi[0]) / 2, (llo[1] + lhi[1]) / 2, lhi[2] - 0.015]) + side * radius * u
             point = np.asarray(o["pos"]) + body @ local
+            self.grasp["preclose"] = PRECLOSE_STEPS  # narrow the fingers so the inner one clears the bowl's floor
         else:  # close across the narrower horizontal side of the object's own box
             short = 0 if extent[0] <= extent[1] else 1
             axis = body[:, short]
@@ -174,13 +184,16 @@ class LiberoExpertPolicy(BasePolicy):
             if not g:
                 point, axis = self._grasp_pose(p, rot)
                 g.update(point=point, axis=axis)
-            above = g["point"] + np.array([0, 0, 0.08])
-            above[2] = max(above[2], min(eef[2], g["point"][2] + 0.2))
+            above = above_point(g, eef)
             err = np.linalg.norm((above - eef)[:2])
             yaw_err = abs(np.arctan2(np.cross(rot[:, 1], g["axis"])[2], rot[:, 1] @ g["axis"]))
             if (err < 0.01 and yaw_err < 0.08) or self.t_phase > 80:
-                self._set("descend")
+                self._set("preclose" if g.get("preclose") else "descend")
             return self._move(eef, rot, above, g["axis"], OPEN)
+        if self.phase == "preclose":
+            if self.t_phase >= g["preclose"]:
+                self._set("descend")
+            return self._move(eef, rot, above_point(g), g["axis"], CLOSE)
         if self.phase == "descend":
             g.setdefault("z_hist", []).append(eef[2])
             stalled = len(g["z_hist"]) > 8 and g["z_hist"][-8] - eef[2] < 0.004
@@ -188,7 +201,7 @@ class LiberoExpertPolicy(BasePolicy):
                 return self._retry(eef, rot)
             if np.linalg.norm(g["point"] - eef) < 0.008 or self.t_phase > 40 or stalled:
                 self._set("close")
-            return self._move(eef, rot, g["point"], g["axis"], OPEN, max_speed=0.6)
+            return self._move(eef, rot, g["point"], g["axis"], HOLD if g.get("preclose") else OPEN, max_speed=0.6)
         if self.phase == "close":
             if self.t_phase >= 12:
                 g["offset"] = eef - obj_pos  # hand-to-object offset, kept while carrying

@@ -33,7 +33,8 @@ class SimplerSuite:
     def __init__(self, eggplant_full_layouts: bool = False, success_mode: str = "final",
                  max_steps: int | None = None, render_backend: str | None = None):
         if success_mode not in SUCCESS_MODES:
-            raise VlaBenchError(f"simpler: unknown success_mode {success_mode!r}; choose one of {', '.join(SUCCESS_MODES)}")
+            raise VlaBenchError(f"simpler: unknown success_mode {success_mode!r}; "
+                                f"choose one of {', '.join(SUCCESS_MODES)}")
         if max_steps is not None and (not isinstance(max_steps, int) or max_steps < 1):
             raise VlaBenchError(f"simpler: max_steps must be a positive integer or None, got {max_steps!r}")
         self.eggplant_full_layouts = bool(eggplant_full_layouts)
@@ -112,8 +113,8 @@ class SimplerSuite:
                         "early_stop": "first step with the success flag ends the episode",
                         "any": "success flag held at any step; runs to the step limit"}[self.success_mode],
             "success_mode": self.success_mode,
-            "partial_metrics": ["is_src_obj_grasped (any step)", "consecutive_grasp (>=5 steps, any time)",
-                                "src_on_target (final step)"],
+            "partial_metrics": ["grasped = ManiSkill is_src_obj_grasped (any step)",
+                                "consecutive_grasp (>=5 steps, any time)", "src_on_target_final (final step)"],
             "reset_policy_each_subtask": False,
             "reference": "ManiSkill3 -v1 envs (SimplerEnv maniskill3 branch); published SimplerEnv numbers "
                          "come from the ManiSkill2 -v0 envs (eggplant layouts differ)",

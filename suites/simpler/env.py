@@ -173,7 +173,8 @@ class SimplerEpisodeEnv:
             "subtasks": [SubtaskResult(self._task.env_id, self._success, self._steps)],
             "metrics": {
                 "success_final_step": f["success"], "src_on_target_final": f["src_on_target"],
-                "is_src_obj_grasped": f["is_src_obj_grasped"], "consecutive_grasp": f["consecutive_grasp"],
+                # ManiSkill's is_src_obj_grasped: both fingers held the source at some step (OR over the episode)
+                "grasped": f["is_src_obj_grasped"], "consecutive_grasp": f["consecutive_grasp"],
                 "first_success_step": self._first_success, "steps": self._steps,
             },
         }

@@ -113,7 +113,10 @@ class SimplerExpertPolicy(BasePolicy):
         goal_b = base_r.T @ (self.goal - pv["base_pose"][:3])
         delta = goal_b - target_b[:3]
         n = np.linalg.norm(delta)
-        cap = self.max_step / 2 if self.phase == "lift" else self.max_step  # a slow start keeps thin objects held
+        # held objects (a thin spoon above all) slip under fast lifts and swings: go slower while carrying
+        cap = {"lift": 0.5, "carry": 0.67}.get(self.phase, 1.0) * self.max_step
+        if self.phase in ("lift", "carry"):  # and ramp up the speed from rest
+            cap = min(cap, 0.006 * (self.phase_steps + 1))
         if n > cap:
             delta *= cap / n
         dyaw = 0.0
@@ -131,7 +134,7 @@ class SimplerExpertPolicy(BasePolicy):
     def _advance(self, reached: bool) -> None:
         order = ["approach", "descend", "close", "lift", "carry", "lower", "release", "retreat", "hold"]
         timed = {"close": 5, "release": 3}
-        limit = {"approach": 12, "descend": 8, "lift": 8, "carry": 12, "lower": 8, "retreat": 5}
+        limit = {"approach": 12, "descend": 8, "lift": 8, "carry": 14, "lower": 8, "retreat": 5}
         ph = self.phase
         if ph == "hold":
             return

@@ -1,0 +1,124 @@
+"""UDVLAPolicy end to end on fake observations of the CALVIN camera sizes (no simulator)."""
+import numpy as np
+import pytest
+import torch
+
+from vla_bench.registry import make_policy
+from vla_bench.types import ActionSpec, EpisodeSpec, Observation, VlaBenchError
+
+pytestmark = pytest.mark.udvla
+
+CALVIN_SPEC = ActionSpec(dim=7, low=(-1.0,) * 7, high=(1.0,) * 7, gripper_index=6,
+                         gripper_convention="+1 open, -1 close", binary_gripper=True)
+
+
+@pytest.fixture(autouse=True, scope="module")
+def _one_thread():
+    n = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(n)
+
+
+def _episode(suite="calvin"):
+    return EpisodeSpec(suite=suite, split="D", episode_id="0", index=0, task="open_drawer",
+                       subtasks=("open_drawer",), seed=0)
+
+
+def _obs(rng, instruction="open the drawer"):
+    return Observation(images={"rgb_static": rng.integers(0, 256, (200, 200, 3), dtype=np.uint8),
+                               "rgb_gripper": rng.integers(0, 256, (84, 84, 3), dtype=np.uint8)},
+                       proprio=np.zeros(15), instruction=instruction)
+
+
+@pytest.fixture(scope="module")
+def policy():
+    p = make_policy("udvla", steps=6)
+    p.reset(_episode(), CALVIN_SPEC)
+    return p
+
+
+def test_tiny_policy_chunks_every_call(policy):
+    rng = np.random.default_rng(0)
+    for i in range(3):
+        chunk = CALVIN_SPEC.validate(policy.act(_obs(rng, ["open the drawer", "lift the red block", ""][i])))
+        assert chunk.shape == (10, 7) and np.isin(chunk[:, 6], (-1.0, 1.0)).all()
+        assert policy.last_info["forwards"] <= 6
+    fut = policy.future_images()
+    assert fut["rgb_static"].shape == (40, 40, 3) and fut["rgb_gripper"].shape == (16, 16, 3)
+    assert fut["rgb_static"].dtype == np.uint8
+    cfg = policy.config()
+    assert cfg["resolved"]["mask"] == "token_level" and cfg["resolved"]["kv_cache"] is True
+
+
+def test_same_seed_same_chunk_and_decoders(policy):
+    obs = _obs(np.random.default_rng(1))
+    a, b = policy.act(obs), policy.act(obs)
+    w = policy.last_window.clone()
+    policy.act(obs)
+    assert np.array_equal(a, b) and torch.equal(w, policy.last_window)
+    ar = make_policy("udvla", decoder="id", steps=4)
+    ar.reset(_episode(), CALVIN_SPEC)
+    assert ar.act(obs).shape == (10, 7)
+
+
+def test_bad_inputs_are_named(policy):
+    obs = _obs(np.random.default_rng(2))
+    del obs.images["rgb_gripper"]
+    with pytest.raises(VlaBenchError, match="rgb_gripper"):
+        policy.act(obs)
+    with pytest.raises(VlaBenchError, match="decoder"):
+        make_policy("udvla", decoder="beam")
+    with pytest.raises(VlaBenchError, match="dimensions"):
+        make_policy("udvla").reset(_episode(), ActionSpec(dim=6, low=(-1.0,) * 6, high=(1.0,) * 6))
+
+
+def test_single_camera_suite_rebuilds_tiny_layout():
+    p = make_policy("udvla", steps=4)
+    spec = ActionSpec(dim=7, low=(-1.0,) * 7, high=(1.0,) * 7, gripper_index=6, binary_gripper=True)
+    p.reset(_episode("simpler"), spec)
+    assert len(p.layout.views) == 1
+    obs = Observation(images={"3rd_view_camera": np.zeros((480, 640, 3), np.uint8)}, proprio=np.zeros(7),
+                      instruction="put the spoon on the towel")
+    assert spec.validate(p.act(obs)).shape == (10, 7)
+
+
+def test_bundle_checkpoint_reloads_same_actions(tmp_path, policy):
+    from vla_bench.adapters.udvla.checkpoint import save_bundle
+
+    save_bundle(tmp_path / "ck", policy.backbone, {"chunk": 10}, normalizer=policy.normalizer,
+                fast=policy.fast, vq=policy.vq)
+    again = make_policy("udvla", checkpoint=str(tmp_path / "ck"), steps=6)
+    again.reset(_episode(), CALVIN_SPEC)
+    assert again.kind == "bundle" and again.config()["resolved"]["kv_cache"] is True
+    obs = _obs(np.random.default_rng(3))
+    assert np.array_equal(policy.act(obs), again.act(obs))
+    assert torch.equal(policy.last_window, again.last_window)
+
+
+def test_released_layout_checkpoint_through_the_policy(tmp_path):
+    """A tiny checkpoint in the released layout (config.json + shards) + an HF-format Emu3 VQ-VAE folder."""
+    from vla_bench.adapters.udvla.backbone import Backbone, build_lm, tiny_config
+    from vla_bench.adapters.udvla.checkpoint import write_released
+    from vla_bench.adapters.udvla.layout import TokenLayout
+    from vla_bench.adapters.udvla.vq import Emu3ImageTokenizer
+
+    lay = TokenLayout(base=2304, codebook=32, fast_vocab=2048)          # CALVIN grids, small vocab
+    write_released(tmp_path / "ck", Backbone(build_lm(tiny_config(lay), seed=0), lay), shards=2)
+    Emu3ImageTokenizer.tiny(codebook_size=32).vq.save_pretrained(tmp_path / "vq")
+    try:
+        p = make_policy("udvla", checkpoint=str(tmp_path / "ck"), fast_tokenizer="fast-plus",
+                        vq=str(tmp_path / "vq"), steps=3)
+    except VlaBenchError as exc:
+        if "fast-plus" in str(exc):
+            pytest.skip(f"fast-plus asset pack not available: {exc}")
+        raise
+    r = p.config()["resolved"]
+    assert (p.kind, r["variant"], r["mask"], r["kv_cache"]) == ("released", "released", "released", False)
+    assert p.layout.gen_len == 817
+    p.reset(_episode(), CALVIN_SPEC)
+    chunk = CALVIN_SPEC.validate(p.act(_obs(np.random.default_rng(4))))
+    assert chunk.shape == (10, 7) and p.last_info["forwards"] == 3
+    assert p.future_images()["rgb_static"].shape == (200, 200, 3)
+    with pytest.raises(VlaBenchError, match="fast_tokenizer"):
+        make_policy("udvla", checkpoint=str(tmp_path / "ck"))
