@@ -97,10 +97,10 @@ def jd3p_decode(ctx: PrefixContext, window: torch.Tensor, steps: int = 16, seed:
             conf = torch.cat(conf)
             order = torch.cat([r[0] for r in rows])
             n = paper_reveal_count(k, steps, len(order))
-            chosen = set(order[torch.topk(conf, n).indices].tolist())
+            chosen = torch.zeros_like(frozen)
+            chosen[order[torch.topk(conf, n).indices]] = True
             for pos, logits, ids in rows:
-                sel = torch.tensor([i for i, p in enumerate(pos.tolist()) if p in chosen], dtype=torch.long,
-                                   device=gen.device)
+                sel = chosen[pos].nonzero()[:, 0]
                 if not len(sel):
                     continue
                 lg = logits[sel]

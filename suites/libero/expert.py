@@ -63,10 +63,11 @@ class LiberoExpertPolicy(BasePolicy):
     privileged = True
     cameras: tuple[str, ...] | None = ()
 
-    def __init__(self, gain: float = 2.0, on_unsupported: str = "error"):
+    def __init__(self, gain: float = 2.0, on_unsupported: str = "error", preclose: bool = False):
         if on_unsupported not in ("error", "hold"):
             raise VlaBenchError(f"libero-expert: on_unsupported must be 'error' or 'hold', got {on_unsupported!r}")
-        self._options = {"gain": gain, "on_unsupported": on_unsupported}
+        self._options = {"gain": gain, "on_unsupported": on_unsupported, "preclose": preclose}
+        self.preclose = bool(preclose)
         self.gain = float(gain)
         self.on_unsupported = on_unsupported
         self.plan: Plan | None = None
@@ -119,7 +120,7 @@ class LiberoExpertPolicy(BasePolicy):
                          for f in p["objects"].values())  # in a drawer: its front and the cabinet block one axis
             turn, flip = [(0, 1), (1, 1), (0, -1), (1, -1)][(self.attempts + int(inside)) % 4]
             axis = current if not turn else np.array([-current[1], current[0], 0.0])
-            radius = 0.5 * min(extent[0], extent[1]) - 0.004  # about the middle of the wall
+            radius = 0.5 * min(extent[0], extent[1]) - 0.012
             side = flip * self._clear_side(p, centre, axis, radius)
             # in the bowl's own frame, so a tilted bowl (e.g. resting on a ramekin) is pinched at its wall
             u = body.T @ np.array([axis[0], axis[1], 0.0])
@@ -127,7 +128,8 @@ class LiberoExpertPolicy(BasePolicy):
             u /= np.linalg.norm(u) + 1e-9
             local = np.array([(llo[0] + lhi[0]) / 2, (llo[1] + lhi[1]) / 2, lhi[2] - 0.015]) + side * radius * u
             point = np.asarray(o["pos"]) + body @ local
-            self.grasp["preclose"] = PRECLOSE_STEPS  # narrow the fingers so the inner one clears the bowl's floor
+            if self.preclose:  # narrow the fingers so the inner one clears the bowl's floor
+                self.grasp["preclose"] = PRECLOSE_STEPS
         else:  # close across the narrower horizontal side of the object's own box
             short = 0 if extent[0] <= extent[1] else 1
             axis = body[:, short]

@@ -73,6 +73,8 @@ def prepare() -> str:
     # A directory we control (no config.yaml in it), so a stray user file cannot redirect LIBERO's assets.
     os.environ.setdefault("LIBERO_CONFIG_PATH", str(root / "config"))
     os.environ.setdefault("NUMBA_CACHE_DIR", str(root / "numba"))
+    if "matplotlib" not in sys.modules:  # LIBERO imports it; its font cache goes here, not ~/.cache/matplotlib
+        os.environ.setdefault("MPLCONFIGDIR", str(root / "matplotlib"))
     _install_macros()
     _prepared = True
     return gl

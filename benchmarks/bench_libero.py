@@ -1,0 +1,97 @@
+"""LIBERO speed: steps/s with and without rendering, harness env vs the bare LIBERO loop, cost per option.
+
+    VLA_BENCH_ASSETS=... python benchmarks/bench_libero.py [--steps 15] [--physics-steps 100]
+
+Prints a markdown table. Every row runs libero_spatial task 0, init state 0, one process, random small
+actions; "reset" is seed + reset + set_init_state + the 10 wait steps.
+"""
+from __future__ import annotations
+
+import argparse
+import os
+import time
+
+import numpy as np
+
+from vla_bench.registry import make_suite
+from vla_bench.suite import EnvConfig
+
+
+def bare_loop(size: int, cameras: list[str], steps: int, rng) -> tuple[float, float, float]:
+    from vla_bench.suites.libero import tasks as T
+    from vla_bench.suites.libero.runtime import import_libero_envs
+
+    envs, _ = import_libero_envs()
+    t = time.perf_counter()
+    kwargs = dict(bddl_file_name=str(T.task("libero_spatial", 0).bddl_file), camera_heights=size, camera_widths=size)
+    env = envs.OffScreenRenderEnv(**kwargs, camera_names=cameras) if cameras else \
+        envs.OffScreenRenderEnv(**kwargs, use_camera_obs=False)
+    build = time.perf_counter() - t
+    t = time.perf_counter()
+    env.seed(7)
+    env.reset()
+    env.set_init_state(T.init_states("libero_spatial", 0)[0])
+    for _ in range(10):
+        env.step([0, 0, 0, 0, 0, 0, -1])
+    reset = time.perf_counter() - t
+    t = time.perf_counter()
+    for _ in range(steps):
+        env.step(rng.uniform(-0.3, 0.3, 7))
+    rate = steps / (time.perf_counter() - t)
+    env.close()
+    return build, reset, rate
+
+
+def harness(options: dict, config: EnvConfig, steps: int, rng) -> tuple[float, float, float, tuple]:
+    suite = make_suite("libero", **options)
+    spec = suite.episodes("libero_spatial")[0]
+    t = time.perf_counter()
+    env = suite.make_env(config)
+    obs = env.reset(spec)  # builds the scene on first use
+    first = time.perf_counter() - t
+    t = time.perf_counter()
+    obs = env.reset(spec)
+    reset = time.perf_counter() - t
+    t = time.perf_counter()
+    for _ in range(steps):
+        obs = env.step(rng.uniform(-0.3, 0.3, 7)).obs
+    rate = steps / (time.perf_counter() - t)
+    env.close()
+    return first - reset, reset, rate, suite.protocol("libero_spatial").deviations
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--steps", type=int, default=15, help="policy steps per rendered row")
+    ap.add_argument("--physics-steps", type=int, default=100, help="policy steps per physics-only row")
+    args = ap.parse_args()
+    rng = np.random.default_rng(0)
+    both = ["agentview", "robot0_eye_in_hand"]
+    rows = []
+
+    def add(name, build, reset, rate, dev=()):
+        rows.append((name, build, reset, rate, ", ".join(dev) or "official"))
+        print(f"  {name}: {rate:.2f} steps/s", flush=True)
+
+    add("bare LIBERO loop, 256 px, both cameras", *bare_loop(256, both, args.steps, rng))
+    add("harness, 256 px, both cameras (official)", *harness({}, EnvConfig(), args.steps, rng))
+    add("harness, 256 px, agentview only", *harness({}, EnvConfig(cameras=("agentview",)), args.steps, rng))
+    add("harness, 256 px, wrist only", *harness({}, EnvConfig(cameras=("wrist",)), args.steps, rng))
+    add("harness, 256 px rendered, resized to 224", *harness({}, EnvConfig(image_size=224), args.steps, rng))
+    add("harness, rendered at 224 px, both", *harness({"image_size": 224}, EnvConfig(), args.steps, rng))
+    add("harness, rendered at 128 px, both", *harness({"image_size": 128}, EnvConfig(), args.steps, rng))
+    add("harness, 256 px, both, MSAA off", *harness({"msaa": False}, EnvConfig(), args.steps, rng))
+    add("bare LIBERO loop, no camera obs", *bare_loop(256, [], args.physics_steps, rng))
+    add("harness, no cameras (no GL context)", *harness({}, EnvConfig(cameras=()), args.physics_steps, rng))
+    add("harness, no cameras, privileged state", *harness({}, EnvConfig(cameras=(), privileged=True),
+                                                           args.physics_steps, rng))
+    gl = os.environ.get("MUJOCO_GL")
+    print(f"\n### LIBERO speed (MUJOCO_GL={gl}, {os.cpu_count()} CPUs, one process)\n")
+    print("| configuration | build s | reset s | steps/s | ms/step | protocol |")
+    print("|---|---|---|---|---|---|")
+    for name, build, reset, rate, dev in rows:
+        print(f"| {name} | {build:.1f} | {reset:.1f} | {rate:.2f} | {1000 / rate:.0f} | {dev} |")
+
+
+if __name__ == "__main__":
+    main()
