@@ -22,7 +22,8 @@ OPEN, CLOSE, HOLD = -1.0, 1.0, 0.0  # HOLD: the finger command stays where it is
 PRECLOSE_STEPS = 5  # finger command -1 -> +0.25: fingertips settle about 5 cm apart
 MAX_OPENING = 0.075  # usable finger opening of the Panda gripper (m)
 CLOSED_ON_NOTHING = 0.003
-MAX_ATTEMPTS = 4  # finger joint gap (m) below which the hand holds nothing
+MAX_ATTEMPTS = 4
+FINGER_REACH = 0.048  # fingertip distance from the hand centre when open  # finger joint gap (m) below which the hand holds nothing
 DOWN = np.array([0.0, 0.0, -1.0])
 
 
@@ -142,16 +143,17 @@ class LiberoExpertPolicy(BasePolicy):
         return point, axis
 
     def _clear_side(self, p, centre, axis, radius) -> float:
+        """The side (+1/-1 along the finger axis) whose outer fingertip is farther from everything else."""
         best, best_gap = 1.0, -np.inf
         for side in (1.0, -1.0):
-            pt = centre + side * radius * axis
+            tip = centre + side * (radius + FINGER_REACH) * axis
             gap = np.inf
             for name, o in p["objects"].items():
-                if name == self.plan.obj or o["is_fixture"]:
-                    continue
                 lo, hi = o["aabb"]
-                gap = min(gap, float(np.linalg.norm(np.maximum(0, np.maximum(lo[:2] - pt[:2], pt[:2] - hi[:2])))))
-            if gap > best_gap:
+                if name == self.plan.obj or (o["is_fixture"] and np.all(centre > lo) and np.all(centre < hi)):
+                    continue  # the object itself, or the fixture it sits in (a drawer)
+                gap = min(gap, float(np.linalg.norm(np.maximum(0, np.maximum(lo[:2] - tip[:2], tip[:2] - hi[:2])))))
+            if gap > best_gap + 1e-6:
                 best, best_gap = side, gap
         return best
 
