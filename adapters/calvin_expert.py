@@ -218,10 +218,11 @@ class CalvinExpertPolicy(BasePolicy):
             yield from self.wait(3, OPEN)
         elif held:
             return
+        # back off before opening: fingers opened around a handle (switch bar, fin) snag on it
+        if self.tcp()[2] < TRAVEL_Z - 0.06:
+            yield from self.retreat(CLOSE if self.p["gripper_action"] < 0 else OPEN)
         if self.p["gripper_action"] < 0:
             yield from self.wait(4, OPEN)
-        if self.tcp()[2] < TRAVEL_Z - 0.06:
-            yield from self.retreat(OPEN)
 
     def free_table_spot(self, held: str) -> np.ndarray:
         """A point on the table top in front of the cabinet, far from the other blocks and the button."""
@@ -298,7 +299,7 @@ class CalvinExpertPolicy(BasePolicy):
         want = 1 if on else 0
         lit = lambda: self.p["info"]["scene_info"]["lights"]["lightbulb"]["logical_state"] == want  # noqa: E731
         yield from self.move(start + sign * 0.12 * u, None, CLOSE, tol=0.01, steps=60, speed=0.5, until=lit)
-        yield from self.move(self.tcp() + 0.04 * n, None, CLOSE, tol=0.01, steps=10)
+        yield from self.move(self.tcp() + 0.06 * n, None, CLOSE, tol=0.01, steps=15)
         self.pitch = 0.0
 
     # -- blocks

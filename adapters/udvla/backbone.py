@@ -103,13 +103,19 @@ class Backbone:
     def dtype(self) -> torch.dtype:
         return next(self.lm.parameters()).dtype
 
-    def hidden(self, ids: torch.Tensor, allowed: torch.Tensor, cache=None, start: int | None = None) -> torch.Tensor:
+    def hidden(self, ids: torch.Tensor, allowed: torch.Tensor | None = None, cache=None, start: int | None = None,
+               bias: torch.Tensor | None = None) -> torch.Tensor:
         """Final hidden states [B, L, H] for ``ids`` [B, L] placed after the cache (positions continue
-        from the cache length unless ``start`` says otherwise). The cache, if given, grows by L."""
+        from the cache length unless ``start`` says otherwise). The cache, if given, grows by L.
+        The mask is ``allowed`` (bool [B, L, K]) or an already built ``bias`` (``additive`` of it)."""
         past = cache_length(cache)
         start = past if start is None else start
         pos = torch.arange(start, start + ids.shape[1], device=ids.device)[None].expand(ids.shape[0], -1)
-        mask = additive(allowed.to(ids.device), self.dtype)
+        if bias is None:
+            if allowed is None:
+                raise ValueError("Backbone.hidden needs an attention mask: allowed or bias")
+            bias = additive(allowed.to(ids.device), self.dtype)
+        mask = bias.to(ids.device)
         out = self.lm.model(input_ids=ids, attention_mask=mask, position_ids=pos,
                             use_cache=cache is not None, **{self._kw: cache})
         return out.last_hidden_state
@@ -118,8 +124,22 @@ class Backbone:
         """LM-head logits in float32, over all ids or only over ``subset`` (1-D id tensor)."""
         w = self.lm.lm_head.weight
         if subset is not None:
-            w = w.index_select(0, subset.to(w.device))
+            w = self._rows(w, subset)
         return torch.nn.functional.linear(hidden, w).float()
 
     def logits(self, ids, allowed, cache=None, start=None):
         return self.project(self.hidden(ids, allowed, cache, start))
+
+    def _rows(self, w: torch.Tensor, subset: torch.Tensor) -> torch.Tensor:
+        """LM-head rows of ``subset``; under no_grad kept per subset tensor while the weights are unchanged
+        (AR projects one position per call, so re-gathering the rows each time is a large share of its step)."""
+        if torch.is_grad_enabled():
+            return w.index_select(0, subset.to(w.device))
+        store = self.__dict__.setdefault("_row_cache", {})
+        hit = store.get(id(subset))
+        wkey = (w.data_ptr(), w._version, w.dtype, w.device)
+        if hit is None or hit[0] is not subset or hit[1] != wkey:
+            if len(store) >= 4:
+                store.clear()
+            hit = store[id(subset)] = (subset, wkey, w.index_select(0, subset.to(w.device)))
+        return hit[2]

@@ -8,7 +8,7 @@ import torch
 
 from vla_bench.adapters.udvla.backbone import Backbone, cache_length, crop_cache, new_cache
 from vla_bench.adapters.udvla.layout import TokenLayout
-from vla_bench.adapters.udvla.masks import build_allowed, token_levels
+from vla_bench.adapters.udvla.masks import additive, build_allowed, token_levels
 
 IMAGE, ACTION, FIXED = 0, 1, -1
 
@@ -62,6 +62,9 @@ class PrefixContext:
         self.image_ids, self.action_ids = (s.to(backbone.device) for s in id_sets(self.layout, extra_action_id))
         self.cache = None
         self.forwards = 0
+        lay = self.layout
+        self._structural = torch.tensor([lay.BOI, lay.EOI, lay.BOA, lay.EOA, lay.PAD], device=self.prefix.device)
+        self._bias_key, self._bias_val = None, None
         if use_cache:
             self.cache = new_cache(backbone.lm)
             self.last_hidden = self._run(self.prefix, 0)[:, -1:]
@@ -75,9 +78,20 @@ class PrefixContext:
         levels = token_levels(full, self.layout)[start:][None] if self.rule == "token_level" else None
         return build_allowed(self.rule, seg, self.layout, past_len=start, levels=levels)
 
+    def _bias(self, full: torch.Tensor, start: int) -> torch.Tensor:
+        """Additive mask for ``full[start:]`` after ``start`` visible positions. Every rule depends on the
+        ids only through where the structural ids (BOI/EOI/BOA/EOA/PAD) sit, so a denoising loop, whose
+        window changes only in code/action ids, reuses one mask instead of rebuilding [L, P+L] each step."""
+        seg = full[start:]
+        hit = torch.isin(seg, self._structural).nonzero()[:, 0]
+        key = (start, len(seg), hit.tolist(), seg[hit].tolist())
+        if self._bias_key != key:  # one entry: AR/Jacobi/extend change the length every call anyway
+            self._bias_key, self._bias_val = key, additive(self._allowed(full, start), self.bb.dtype)
+        return self._bias_val
+
     def _run(self, ids: torch.Tensor, past: int) -> torch.Tensor:
         full = torch.cat([self.prefix[:past], ids]) if past else ids
-        return self.bb.hidden(ids[None], self._allowed(full, past), cache=self.cache, start=past)
+        return self.bb.hidden(ids[None], bias=self._bias(full, past), cache=self.cache, start=past)
 
     def predict(self, window: torch.Tensor, keep: bool = False) -> torch.Tensor:
         """Hidden states [L, H] that predict each window position (shift: position j from j-1).
@@ -92,7 +106,7 @@ class PrefixContext:
             self._last_window_hidden = h[:, -1:]
             return out
         full = torch.cat([self.prefix, window])
-        h = self.bb.hidden(full[None], self._allowed(full, 0), cache=None, start=0)
+        h = self.bb.hidden(full[None], bias=self._bias(full, 0), cache=None, start=0)
         self._last_window_hidden = h[:, -1:]
         return h[0, self.P - 1:self.P + len(window) - 1]
 

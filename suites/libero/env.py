@@ -62,10 +62,11 @@ def _resize(img: np.ndarray, size: int) -> np.ndarray:
     return np.asarray(Image.fromarray(img).resize((size, size), resample=Image.BILINEAR))
 
 
-def _no_frame(shape):
+def _no_frame(shape, modality: str):
     def sensor(obs_cache):
         return np.zeros(shape, dtype=np.uint8)
 
+    sensor.__modality__ = modality  # what robosuite's @sensor decorator sets
     return sensor
 
 
@@ -148,11 +149,12 @@ class LiberoEnv:
         for cam in self.cameras:
             name = f"{P.CAMERAS[cam]}_image"
             obs = inner._observables[name]
+            # Set directly: modify_observable() would call the sensor once to validate it, i.e. render.
             if on:
                 self._real_sensors[name] = obs._sensor
-                inner.modify_observable(name, "sensor", _no_frame((self.render_size, self.render_size, 3)))
+                obs._sensor = _no_frame((self.render_size, self.render_size, 3), obs.modality)
             else:
-                inner.modify_observable(name, "sensor", self._real_sensors.pop(name))
+                obs._sensor = self._real_sensors.pop(name)
 
     # -- episode --------------------------------------------------------------------------------
     def _check_spec(self, spec: EpisodeSpec) -> tuple[str, int, int]:

@@ -122,13 +122,17 @@ class LiberoExpertPolicy(BasePolicy):
             turn, flip = [(0, 1), (1, 1), (0, -1), (1, -1)][(self.attempts + int(inside)) % 4]
             axis = current if not turn else np.array([-current[1], current[0], 0.0])
             radius = 0.5 * min(extent[0], extent[1]) - 0.012
-            side = flip * self._clear_side(p, centre, axis, radius)
             # in the bowl's own frame, so a tilted bowl (e.g. resting on a ramekin) is pinched at its wall
             u = body.T @ np.array([axis[0], axis[1], 0.0])
             u[2] = 0.0
             u /= np.linalg.norm(u) + 1e-9
-            local = np.array([(llo[0] + lhi[0]) / 2, (llo[1] + lhi[1]) / 2, lhi[2] - 0.015]) + side * radius * u
-            point = np.asarray(o["pos"]) + body @ local
+            rim = np.array([(llo[0] + lhi[0]) / 2, (llo[1] + lhi[1]) / 2, lhi[2] - 0.015])
+            points = {s: np.asarray(o["pos"]) + body @ (rim + s * radius * u) for s in (1.0, -1.0)}
+            if body[2, 2] < 0.995:  # tilted: take the raised side, where the inner finger has room
+                side = flip * (1.0 if points[1.0][2] >= points[-1.0][2] else -1.0)
+            else:
+                side = flip * self._clear_side(p, centre, axis, radius)
+            point = points[side]
             if self.preclose:  # narrow the fingers so the inner one clears the bowl's floor
                 self.grasp["preclose"] = PRECLOSE_STEPS
         else:  # close across the narrower horizontal side of the object's own box
@@ -236,7 +240,9 @@ class LiberoExpertPolicy(BasePolicy):
             bottom = float(o["aabb"][0][2])
             release_z = eef[2] - (bottom - (clear + 0.02))
             target = np.array([over[0], over[1], min(release_z, lift_z)])
-            if abs(bottom - (clear + 0.02)) < 0.008 or self.t_phase > 40:
+            g.setdefault("lower_hist", []).append(eef[2])
+            stalled = len(g["lower_hist"]) > 6 and g["lower_hist"][-6] - eef[2] < 0.003
+            if abs(bottom - (clear + 0.02)) < 0.008 or self.t_phase > 40 or stalled:
                 self._set("release")
             return self._move(eef, rot, target, g["axis"], CLOSE)
         if self.phase == "release":
