@@ -132,13 +132,15 @@ def main() -> None:
     for name, rule, fw, s, v, peak, _ in rows:
         print(f"| {name} | {rule} | {fw:.0f} | {1e3 * s / fw:.1f} | {s:.2f} | {v:.1f} | {v / ar_speed:.1f}x | {peak:.0f} |")
     jd, pf = rows[3], rows[3][6]
+    n_steps = jd[2] - 1  # the paper schedule reveals a share of the remaining masks: it may end before T
     ar_step = (ar_s - rows[0][6]) / (ar_fw - 1)
-    jd_step = (jd[3] - pf) / (jd[2] - 1)
-    budget = (ar_s / 4.3 - pf) / args.steps
-    print(f"\nAR: {1e3 * ar_step:.2f} ms per 1-token step. JD3P: {1e3 * jd_step:.1f} ms per step ({L}-token block "
-          f"over {len(prefix) + L} keys, logits on the masked positions). 4.3x at {args.steps} steps needs "
-          f"<= {1e3 * budget:.1f} ms per step ({budget / ar_step:.1f}x an AR step); at the measured step cost "
-          f"4.3x needs <= {max(0.0, (ar_s / 4.3 - pf) / jd_step):.1f} steps.")
+    jd_step = (jd[3] - pf) / n_steps
+    budget = (ar_s / 4.3 - pf) / n_steps
+    print(f"\nAR: {1e3 * ar_step:.2f} ms per 1-token step. JD3P (T={args.steps}, {n_steps:.0f} steps run): "
+          f"{1e3 * jd_step:.1f} ms per step ({L}-token block over {len(prefix) + L} keys, logits on the masked "
+          f"positions) = {jd_step / ar_step:.1f}x an AR step. 4.3x with {n_steps:.0f} steps needs <= "
+          f"{1e3 * budget:.1f} ms per step ({budget / ar_step:.1f}x an AR step); at the measured step cost it "
+          f"needs <= {max(0.0, (ar_s / 4.3 - pf) / jd_step):.1f} steps.")
     print("Paper (8B, H100): AR 50.2, Jacobi 101.6, ID 144.4, JD3P 219.3 tokens/s (1.0x / 2.0x / 2.9x / 4.3x).")
 
 

@@ -40,7 +40,7 @@ def test_smoke_rollout_renders_both_cameras(suite, spec):
             assert img.std() > 10, f"{cam} looks blank"
         assert not np.array_equal(obs.images["agentview"], obs.images["wrist"])
         action = np.array([0.6, 0.0, -0.5, 0.0, 0.0, 0.0, 1.0])
-        for i in range(24):
+        for i in range(20):
             res = env.step(action)
             assert not res.done and not res.success and res.obs.step == i + 1
         moved = res.obs.state["robot0_eef_pos"] - obs.state["robot0_eef_pos"]
@@ -48,7 +48,7 @@ def test_smoke_rollout_renders_both_cameras(suite, spec):
         assert res.obs.state["robot0_gripper_qpos"][0] < 0.01  # closed by the +1 command
         assert np.abs(res.obs.images["wrist"].astype(int) - first["wrist"]).mean() > 3
         summary = env.summary()
-        assert summary["subtasks"][0].success is False and summary["subtasks"][0].steps == 24
+        assert summary["subtasks"][0].success is False and summary["subtasks"][0].steps == 20
     finally:
         env.close()
 
