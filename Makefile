@@ -16,6 +16,7 @@ ifneq ($(wildcard ../shared/assets),)
 export VLA_BENCH_ASSETS ?= $(abspath ../shared/assets)
 endif
 
+.PRECIOUS: $(VENV)/.stamp-%
 .PHONY: eval test bench bench-decoding report install install-% system clean help
 
 help:
