@@ -125,13 +125,13 @@ class LiberoEnv:
 
             env = ControlEnv(**kwargs, use_camera_obs=False, has_offscreen_renderer=False)
         if not self._opts["msaa"] and self.cameras:
+            if not self._opts["hard_reset"]:
+                raise VlaBenchError("libero: msaa=False needs hard_reset=True (the render context is rebuilt at reset)")
             self._disable_msaa(env.env)
         self._env, self._key = env, (split, task_id)
 
     @staticmethod
     def _disable_msaa(inner) -> None:
-        from robosuite.utils.binding_utils import MjRenderContextOffscreen
-
         original = inner._initialize_sim
 
         def initialize_sim(xml_string=None):  # hard reset rebuilds the model: patch every new one
@@ -139,8 +139,6 @@ class LiberoEnv:
             inner.sim.model._model.vis.quality.offsamples = 0
 
         inner._initialize_sim = initialize_sim
-        inner.sim.model._model.vis.quality.offsamples = 0
-        MjRenderContextOffscreen(inner.sim, device_id=inner.render_gpu_device_id)  # replaces the old context
 
     def _set_camera_stubs(self, on: bool) -> None:
         """Skip rendering frames nobody sees (set_init_state, the first 9 wait steps) by swapping the camera
