@@ -80,7 +80,7 @@ def main() -> None:
     add("harness, 256 px rendered, resized to 224", *harness({}, EnvConfig(image_size=224), args.steps, rng))
     add("harness, rendered at 224 px, both", *harness({"image_size": 224}, EnvConfig(), args.steps, rng))
     add("harness, rendered at 128 px, both", *harness({"image_size": 128}, EnvConfig(), args.steps, rng))
-    add("harness, 256 px, both, MSAA off", *harness({"msaa": False}, EnvConfig(), args.steps, rng))
+    add("harness, soft reset (no model rebuild), both", *harness({"hard_reset": False}, EnvConfig(), args.steps, rng))
     add("bare LIBERO loop, no camera obs", *bare_loop(256, [], args.physics_steps, rng))
     add("harness, no cameras (no GL context)", *harness({}, EnvConfig(cameras=()), args.physics_steps, rng))
     add("harness, no cameras, privileged state", *harness({}, EnvConfig(cameras=(), privileged=True),

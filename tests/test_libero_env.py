@@ -2,12 +2,14 @@
 from __future__ import annotations
 
 import dataclasses
+import importlib.util
 
 import numpy as np
 import pytest
 
-pytest.importorskip("robosuite")
-pytest.importorskip("libero.libero.benchmark")
+# find_spec, not importorskip: importing robosuite before the suite's set-up would write /tmp/robosuite.log
+if importlib.util.find_spec("robosuite") is None or importlib.util.find_spec("libero") is None:
+    pytest.skip("LIBERO is not installed (pip install -e '.[libero]')", allow_module_level=True)
 pytestmark = pytest.mark.libero
 
 from vla_bench.registry import make_policy, make_suite  # noqa: E402
@@ -55,9 +57,10 @@ def test_smoke_rollout_renders_both_cameras(suite, spec):
 
 def test_frames_match_the_bare_libero_loop_flipped(suite, spec):
     """Same pixels and state as upstream's own loop (seed, reset, set_init_state, 10 no-ops), flipped 180."""
-    from libero.libero.envs import OffScreenRenderEnv
-
     from vla_bench.suites.libero import tasks as T
+    from vla_bench.suites.libero.runtime import import_libero_envs
+
+    OffScreenRenderEnv = import_libero_envs()[0].OffScreenRenderEnv  # after prepare(): no /tmp/robosuite.log
 
     small = make_suite("libero", image_size=96)
     env = small.make_env(EnvConfig(cameras=("agentview",)))

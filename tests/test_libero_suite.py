@@ -82,7 +82,7 @@ def test_protocol_constants(suite):
         assert c["render_size"] == 256 and c["image_flip"] == "rot180"
         assert c["cameras"] == ["agentview", "wrist"]
         assert c["env_seed"] == 7 and c["num_init_states"] == 50 and c["task_order_index"] == 0
-        assert c["hard_reset"] is True and c["msaa"] is True
+        assert c["hard_reset"] is True
         assert c["versions"]["robosuite"] == "1.4.0"
         assert p.deviations == ()
         assert len(p.asset_checksums) == 20 and "missing" not in p.asset_checksums.values()
@@ -91,11 +91,11 @@ def test_protocol_constants(suite):
 
 def test_pixel_changing_options_are_deviations(suite):
     official = suite.protocol("libero_spatial")
-    odd = LiberoSuite(image_size=224, msaa=False, hard_reset=False, env_seed=3).protocol("libero_spatial")
-    assert odd.deviations == ("render_size=224", "msaa_off", "soft_reset", "env_seed=3")
+    odd = LiberoSuite(image_size=224, hard_reset=False, env_seed=3).protocol("libero_spatial")
+    assert odd.deviations == ("render_size=224", "soft_reset", "env_seed=3")
     assert odd.fingerprint() != official.fingerprint()
     assert LiberoSuite(env_seed=0).protocol("libero_spatial").deviations == ()  # OpenVLA's seed
-    assert suite.options() == {"image_size": 256, "msaa": True, "hard_reset": True, "env_seed": 7}
+    assert suite.options() == {"image_size": 256, "hard_reset": True, "env_seed": 7}
 
 
 def test_bad_suite_input(suite):

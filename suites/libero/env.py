@@ -27,6 +27,7 @@ ACTION_SPEC = ActionSpec(
     gripper_convention="-1 open, +1 close (only the sign is used: each step moves the finger command 0.25 of the "
     "full stroke that way; 0 keeps the command where it is)",
     binary_gripper=True,
+    gripper_open=-1.0,
     frame="world frame end-effector delta (OSC_POSE): translation x0.05 m, axis-angle rotation x0.5 rad per "
     "unit, each clipped to [-1, 1] by the controller",
 )
@@ -124,21 +125,7 @@ class LiberoEnv:
             from libero.libero.envs.env_wrapper import ControlEnv
 
             env = ControlEnv(**kwargs, use_camera_obs=False, has_offscreen_renderer=False)
-        if not self._opts["msaa"] and self.cameras:
-            if not self._opts["hard_reset"]:
-                raise VlaBenchError("libero: msaa=False needs hard_reset=True (the render context is rebuilt at reset)")
-            self._disable_msaa(env.env)
         self._env, self._key = env, (split, task_id)
-
-    @staticmethod
-    def _disable_msaa(inner) -> None:
-        original = inner._initialize_sim
-
-        def initialize_sim(xml_string=None):  # hard reset rebuilds the model: patch every new one
-            original(xml_string)
-            inner.sim.model._model.vis.quality.offsamples = 0
-
-        inner._initialize_sim = initialize_sim
 
     def _set_camera_stubs(self, on: bool) -> None:
         """Skip rendering frames nobody sees (set_init_state, the first 9 wait steps) by swapping the camera

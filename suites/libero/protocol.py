@@ -36,13 +36,11 @@ def package_versions() -> dict[str, str]:
     return out
 
 
-def deviations(image_size: int, msaa: bool, hard_reset: bool, env_seed: int) -> tuple[str, ...]:
+def deviations(image_size: int, hard_reset: bool, env_seed: int) -> tuple[str, ...]:
     """Names of the non-official options in force (empty under the official settings)."""
     out = []
     if image_size != RENDER_SIZE:
         out.append(f"render_size={image_size}")
-    if not msaa:
-        out.append("msaa_off")
     if not hard_reset:
         out.append("soft_reset")
     if env_seed not in OFFICIAL_SEEDS:
@@ -65,7 +63,7 @@ def make_protocol(split: str, options: dict[str, Any], checksums: dict[str, str]
         "render_size": options["image_size"],
         "image_flip": FLIP,
         "image_convention": "opengl",
-        "msaa": options["msaa"],
+        "msaa": "MuJoCo default (offsamples=4)",
         "hard_reset": options["hard_reset"],
         "controller": CONTROLLER,
         "control_freq": CONTROL_FREQ,
@@ -79,6 +77,6 @@ def make_protocol(split: str, options: dict[str, Any], checksums: dict[str, str]
         split=split,
         version=VERSION,
         constants=constants,
-        deviations=deviations(options["image_size"], options["msaa"], options["hard_reset"], options["env_seed"]),
+        deviations=deviations(options["image_size"], options["hard_reset"], options["env_seed"]),
         asset_checksums=checksums,
     )

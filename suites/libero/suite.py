@@ -17,22 +17,19 @@ class LiberoSuite:
     """LIBERO on robosuite/MuJoCo under the OpenVLA/openpi protocol.
 
     Options (all official by default; any other value is listed in the protocol's deviations):
-    ``image_size`` render resolution of both cameras (official 256), ``msaa`` MuJoCo's 4x multisampling
-    (off renders ~2x faster, changes pixels), ``hard_reset`` rebuild the model at every reset as the
-    evaluations do, ``env_seed`` (openpi 7, OpenVLA 0).
+    ``image_size`` render resolution of both cameras (official 256), ``hard_reset`` rebuild the model at
+    every reset as the evaluations do, ``env_seed`` (openpi 7, OpenVLA 0).
     """
 
     name = "libero"
     default_split = P.DEFAULT_SPLIT
 
-    def __init__(self, image_size: int = P.RENDER_SIZE, msaa: bool = True, hard_reset: bool = True,
-                 env_seed: int = P.ENV_SEED):
+    def __init__(self, image_size: int = P.RENDER_SIZE, hard_reset: bool = True, env_seed: int = P.ENV_SEED):
         if not isinstance(image_size, int) or isinstance(image_size, bool) or not 32 <= image_size <= 1024:
             raise VlaBenchError(f"libero: image_size must be an integer in 32..1024 (official 256), got {image_size!r}")
         if not isinstance(env_seed, int) or isinstance(env_seed, bool) or env_seed < 0:
             raise VlaBenchError(f"libero: env_seed must be a non-negative integer, got {env_seed!r}")
-        self._options = {"image_size": image_size, "msaa": bool(msaa), "hard_reset": bool(hard_reset),
-                         "env_seed": env_seed}
+        self._options = {"image_size": image_size, "hard_reset": bool(hard_reset), "env_seed": env_seed}
 
     def options(self) -> dict[str, Any]:
         return dict(self._options)
