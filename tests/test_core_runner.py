@@ -147,3 +147,18 @@ def test_gym_env_drives_a_suite():
         total += r
         done = term or trunc
     assert trunc and total == 0.0
+
+
+
+def test_retry_errors_reruns_only_errored_episodes(results_dir, tmp_path):
+    fixed = tmp_path / "fixed"
+    kw = dict(policy="vla_bench.testing:CrashPolicy", workers=0, episodes=3,
+              policy_options={"crash_on": [1], "mode": "raise", "until_file": str(fixed)})
+    run_dir = run(results_dir, **kw)
+    assert [(r.episode_id, r.attempt) for r in records(run_dir) if r.error] == [("ep001", 1), ("ep001", 2)]
+    run(results_dir, **kw)
+    assert len(records(run_dir)) == 4  # a plain resume keeps the exhausted error
+    fixed.touch()
+    run(results_dir, retry_errors=True, **kw)
+    rs = records(run_dir)
+    assert len(rs) == 5 and rs[-1].episode_id == "ep001" and rs[-1].error is None

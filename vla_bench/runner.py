@@ -7,7 +7,6 @@ run's results (see store.py), so resuming never duplicates an episode.
 """
 from __future__ import annotations
 
-import dataclasses
 import signal
 import time
 import traceback
@@ -423,8 +422,6 @@ def evaluate(cfg: EvalConfig, backend: Backend | None = None) -> Path:
             if r.error is None or not (cfg.retry_errors or retryable(r, job.max_attempts)):
                 done[r.episode_id] = r
         todo = [e for e in episodes if e.episode_id not in done]
-        if cfg.retry_errors:
-            todo = [e for e in episodes if e.episode_id not in done or done[e.episode_id].error]
         progress = _Progress(len(episodes), len(episodes) - len(todo),
                              [r for r in done.values() if r.error is None], cfg.progress, suite.name)
         backend = backend or make_backend(cfg.backend, cfg.workers)
@@ -434,7 +431,7 @@ def evaluate(cfg: EvalConfig, backend: Backend | None = None) -> Path:
             progress.update(result, final=not retryable(result, job.max_attempts))
 
         if todo:
-            backend.run(dataclasses.replace(job), todo, on_result)
+            backend.run(job, todo, on_result)
         progress.close()
     finally:
         store.close()

@@ -132,16 +132,21 @@ class ToyExpert(BasePolicy):
 
 
 class CrashPolicy(BasePolicy):
-    """Kills its own process (as a segfaulting simulator would) on the listed episode indices."""
+    """Kills its own process (as a segfaulting simulator would) on the listed episode indices.
+
+    ``once_dir``: crash only the first time per episode; ``until_file``: crash until that file exists."""
 
     name = "crash"
     cameras = ()
 
-    def __init__(self, crash_on: list[int] = (1,), mode: str = "exit", once_dir: str | None = None):
-        self._options = {"crash_on": list(crash_on), "mode": mode, "once_dir": once_dir}
-        self.crash_on, self.mode, self.once_dir = set(crash_on), mode, once_dir
+    def __init__(self, crash_on: list[int] = (1,), mode: str = "exit", once_dir: str | None = None,
+                 until_file: str | None = None):
+        self._options = {"crash_on": list(crash_on), "mode": mode, "once_dir": once_dir, "until_file": until_file}
+        self.crash_on, self.mode, self.once_dir, self.until_file = set(crash_on), mode, once_dir, until_file
 
     def act(self, obs):
+        if self.until_file and os.path.exists(self.until_file):
+            return np.zeros(self.action_spec.dim)
         if self.episode.index in self.crash_on:
             marker = os.path.join(self.once_dir, f"crashed{self.episode.index}") if self.once_dir else None
             if marker is None or not os.path.exists(marker):
