@@ -13,14 +13,6 @@ from vla_bench.adapters.udvla.layout import ByteTextTokenizer, tiny_layout
 pytestmark = pytest.mark.udvla
 
 
-@pytest.fixture(autouse=True, scope="module")
-def _one_thread():
-    # tiny models on a shared 2-core machine: thread contention costs 10x
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
-
 
 @pytest.fixture(scope="module")
 def setup():

@@ -12,13 +12,6 @@ CALVIN_SPEC = ActionSpec(dim=7, low=(-1.0,) * 7, high=(1.0,) * 7, gripper_index=
                          gripper_convention="+1 open, -1 close", binary_gripper=True)
 
 
-@pytest.fixture(autouse=True, scope="module")
-def _one_thread():
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
-
 
 def _episode(suite="calvin"):
     return EpisodeSpec(suite=suite, split="D", episode_id="0", index=0, task="open_drawer",

@@ -18,14 +18,6 @@ from vla_bench.types import VlaBenchError
 pytestmark = pytest.mark.udvla
 
 
-@pytest.fixture(autouse=True, scope="module")
-def _one_thread():
-    # tiny models on a shared 2-core machine: thread contention costs 10x
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
-
 
 def _samples(lay, fast, n=4):
     rng = np.random.default_rng(0)
