@@ -423,7 +423,8 @@ def evaluate(cfg: EvalConfig, backend: Backend | None = None) -> Path:
                 done[r.episode_id] = r
         todo = [e for e in episodes if e.episode_id not in done]
         progress = _Progress(len(episodes), len(episodes) - len(todo),
-                             [r for r in done.values() if r.error is None], cfg.progress, suite.name)
+                             [done[e.episode_id] for e in episodes if e.episode_id in done], cfg.progress,
+                             suite.name)
         backend = backend or make_backend(cfg.backend, cfg.workers)
 
         def on_result(result: EpisodeResult) -> None:
