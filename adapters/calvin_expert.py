@@ -23,6 +23,10 @@ TRAVEL_Z = 0.58        # cruise height: clears blocks, handles and the sloped sl
 TABLE_TOP = 0.44       # blocks rest with their centre ~0.02 above it
 GRASP_DZ = 0.005       # TCP above the block centre when grasping
 BLOCK_TASKS = {"place_in_slider", "place_in_drawer", "stack_block"}
+# Inside the sliding cabinet the top board's front edge (y ~0.125, z ~0.63) sits over the back of an upright
+# hand at grasp height; pitching the fingers toward +y by this much swings the wrist out under it.
+CABINET_PITCH = 0.5
+Q7_LIMIT = 2.75        # |joint 7| the wrist may be turned to (URDF limit 2.8973)
 
 
 def wrap(a: float) -> float:
@@ -47,7 +51,7 @@ class CalvinExpertPolicy(BasePolicy):
         self._options = {"speed": speed, "retries": retries}
         self.speed, self.retries = float(speed), int(retries)
         self._plan, self._key = None, None
-        self.pitch = 0.0  # tilt of the approach toward +y (negative pitch), used only for the switch
+        self.pitch = 0.0  # tilt of the fingers toward +y (negative pitch at yaw ~pi/2): switch, cabinet
         self.tilt = 0.0   # roll offset: leans the wide hand away from a cabinet wall (kept until travel)
 
     # ------------------------------------------------------------------ policy API
@@ -110,10 +114,12 @@ class CalvinExpertPolicy(BasePolicy):
 
     def grasp_yaw(self, block_yaw: float) -> float:
         """Gripper yaw that closes across the block's short side: the block yaw modulo pi, nearest the
-        current yaw (keeps joint 7 inside its range)."""
+        current yaw, unless that turn would drive joint 7 (which turns opposite to the yaw) past its limit."""
         ref = self.yaw()
-        return ref + wrap(block_yaw - ref) if abs(wrap(block_yaw - ref)) <= math.pi / 2 \
-            else ref + wrap(block_yaw + math.pi - ref)
+        turns = sorted((wrap(block_yaw + k * math.pi - ref) for k in (0, 1)), key=abs)
+        q7 = float(self.p["robot_obs"][13])
+        ok = [d for d in turns if abs(q7 - d) < Q7_LIMIT]
+        return ref + (ok or turns)[0]
 
     def carry_yaw(self, want: float) -> float:
         """Gripper yaw equal to ``want`` modulo pi, nearest the current yaw."""
@@ -209,8 +215,10 @@ class CalvinExpertPolicy(BasePolicy):
     def tidy(self, task: str):
         """Undo what the previous subtask left: put a held block down unless the task needs it, open the
         gripper, and get the TCP up to a safe height."""
-        self.pitch = 0.0
+        yield from self.leave_cabinet(CLOSE if self.p["gripper_action"] < 0 else OPEN)
         held = self.held_block()
+        if not held:
+            self.pitch = 0.0
         if held and task not in BLOCK_TASKS:
             spot = self.free_table_spot(held)
             off = self.block(held)["pos"] - self.tcp()
@@ -223,6 +231,7 @@ class CalvinExpertPolicy(BasePolicy):
             yield from self.retreat(CLOSE if self.p["gripper_action"] < 0 else OPEN)
         if self.p["gripper_action"] < 0:
             yield from self.wait(4, OPEN)
+        self.pitch = 0.0
 
     def free_table_spot(self, held: str) -> np.ndarray:
         """A point on the table top in front of the cabinet, far from the other blocks and the button."""
@@ -261,7 +270,8 @@ class CalvinExpertPolicy(BasePolicy):
         y, z = lo[1] + 0.06, 0.505
         x0 = hx - direction * 0.05
         yield from self.goto([x0, y - 0.07, z], math.pi / 2, CLOSE, tol=0.01)
-        yield from self.move([x0, y, z], math.pi / 2, CLOSE, tol=0.008)
+        # the hand can rest on the door's sloped face just short of y: close enough to push from there
+        yield from self.move([x0, y, z], math.pi / 2, CLOSE, tol=0.015)
         start = self.joint("base__slide")
         lim = self.p["table_joints"]["base__slide"]["limits"]
         end = (lim[0] if direction > 0 else lim[1]) if to_limit else start - direction * 0.17
@@ -317,6 +327,24 @@ class CalvinExpertPolicy(BasePolicy):
         lo, hi = self.link("plank_link")["aabb"]
         return bool(lo[0] < pos[0] < hi[0] and lo[1] - 0.02 < pos[1] < hi[1] + 0.02)
 
+    def cabinet_front(self) -> float:
+        return float(self.link("plank_link")["aabb"][0][1]) - 0.04
+
+    def leave_cabinet(self, grip):
+        """Back the (pitched) hand straight out of the cabinet toward -y before anything else moves it: an
+        upright hand or a sideways move would hit the top board or the door."""
+        t = self.tcp()
+        if self.pitch != 0.0 and self.in_cabinet(t) and t[2] < TRAVEL_Z + 0.03:
+            yield from self.move([t[0], self.cabinet_front(), t[2] + 0.01], None, grip, tol=0.015, steps=30)
+        if not self.held_block():  # a block grasped pitched stays level only while the pitch is kept
+            self.pitch = 0.0
+
+    def settle_pitch(self, pos, yaw, grip, steps=20):
+        for _ in range(steps):
+            if abs(wrap(self.pitch - float(self.p["tcp_euler"][1]))) < 0.05:
+                return
+            yield self._action(pos, yaw, grip)
+
     def clear_door(self, x: float, half: float = 0.125):
         """Push the sliding door fully away if it is within ``half`` of x (the hand is that wide)."""
         lo, hi = self.link("slide_link")["aabb"]
@@ -324,6 +352,7 @@ class CalvinExpertPolicy(BasePolicy):
             yield from self.slider(+1 if (lo[0] + hi[0]) / 2 > x else -1, to_limit=True)
 
     def grasp(self, name: str, lift: float):
+        yield from self.leave_cabinet(OPEN)
         b = self.block(name)
         if self.in_cabinet(b["pos"]):
             yield from self.clear_door(float(b["pos"][0]))
@@ -332,12 +361,16 @@ class CalvinExpertPolicy(BasePolicy):
         shift, tilt = np.zeros(3), 0.0
         if self.in_cabinet(b["pos"]):
             # the cabinet's side walls and top board crowd the wide hand: lean it away from the nearer side
-            # wall, keep the hand square to the cabinet and grasp the block nearer its front end
+            # wall and keep the hand square to the cabinet (grasping at the block centre, so it hangs level)
             tilt = self.wall_tilt(float(b["pos"][0]))
             ref = self.grasp_yaw(math.pi / 2)
             yaw = ref + float(np.clip(wrap(yaw - ref), -0.15, 0.15))
-            ax = np.array([math.cos(b["euler"][2]), math.sin(b["euler"][2]), 0.0])
-            shift = -np.sign(ax[1]) * ax * min(0.012, max(0.0, (b["aabb"][1][1] - b["aabb"][0][1]) / 2 - 0.025))
+            # come in from the front at the block's x (sweeping sideways at cruise height catches the door's
+            # sloped face), pitching the wrist away from the top board before entering
+            front = np.array([b["pos"][0] + shift[0], self.cabinet_front(), TRAVEL_Z])
+            yield from self.goto(front, yaw, OPEN, tol=0.015, tilt=tilt)
+            self.pitch = -CABINET_PITCH * math.copysign(1.0, math.sin(yaw))
+            yield from self.settle_pitch(front, yaw, OPEN)
         yield from self.goto(b["pos"] + shift + [0, 0, 0.07], yaw, OPEN, tol=0.01, tilt=tilt)
         b = self.block(name)
         yield from self.move(b["pos"] + shift + [0, 0, 0.03], yaw, OPEN, tol=0.01)
@@ -366,6 +399,7 @@ class CalvinExpertPolicy(BasePolicy):
                              until=touched)
         yield from self.wait(5, OPEN)
         yield from self.retreat(OPEN)
+        self.pitch = 0.0
 
     def place(self, where: str):
         held = self.held_block()
@@ -398,7 +432,9 @@ class CalvinExpertPolicy(BasePolicy):
                 and self.block(n)["pos"][2] < TABLE_TOP + 0.03 and self.block(n)["pos"][1] < 0.0]
         if not base:
             return
-        under = min(base, key=lambda n: np.linalg.norm(self.block(n)["pos"][:2] - self.tcp()[:2]))
+        # a block leaning on something (e.g. pushed against the button) tips the one set on it over
+        tilted = lambda n: bool(np.max(np.abs(self.block(n)["euler"][:2])) > 0.2)  # noqa: E731
+        under = min(base, key=lambda n: (tilted(n), np.linalg.norm(self.block(n)["pos"][:2] - self.tcp()[:2])))
         u = self.block(under)
         dest = u["pos"] + [0, 0, 0.042]
         other = self.block(under)["uid"]
