@@ -91,13 +91,12 @@ class ReplayPolicy(BasePolicy):
             raise VlaBenchError(
                 f"replay policy: recorded actions have shape {actions.shape}, the suite needs (T, {action_spec.dim})"
             )
-        self.actions, self.t = actions, 0
+        self.actions = actions
 
     def act(self, obs: Observation) -> np.ndarray:
-        if obs.step == 0:  # CALVIN resets policies at every subtask; the recording spans the whole chain
-            self.t = 0
-        if self.t >= len(self.actions):
+        # Index by the episode step the runner reports, not a private counter: CALVIN resets policies at
+        # every subtask and the runner drops the rest of a chunk when a subtask changes.
+        t = obs.step
+        if t >= len(self.actions):
             return _noop(self.action_spec)
-        out = self.actions[self.t:self.t + self.chunk]
-        self.t += len(out)
-        return out
+        return self.actions[t:t + self.chunk]
