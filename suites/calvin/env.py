@@ -1,5 +1,10 @@
 """The CALVIN episode env: one 5-subtask chain per episode on a reused ``CalvinSim`` (spec §6.8).
 
+The sim client is reused, but by default (``fresh_physics=True``) each episode's world is rebuilt at reset, so
+an episode's physics does not depend on what ran before in the process: one worker, several workers, any
+order and a resume give identical per-episode results, each equal to the official env's first reset in a
+fresh process. ``fresh_physics=False`` carries the PyBullet state over episodes, as upstream's loop does.
+
 ``reset(spec)`` resets the sim from ``spec.init_state`` (robot_obs/scene_obs, or the condition). ``step(a)``
 executes one action, then checks ONLY the current subtask's predicate against the info taken when that
 subtask started. On success the chain moves on in place (no reset; fresh start info; ``subtask_changed``;
@@ -83,13 +88,14 @@ def init_obs(init_state) -> tuple[np.ndarray, np.ndarray]:
 
 class CalvinEpisodeEnv:
     def __init__(self, config: EnvConfig = EnvConfig(), scene: str = "D", action_mode: str = "relative",
-                 renderer: str = "tiny"):
+                 renderer: str = "tiny", fresh_physics: bool = True):
         if action_mode not in ("relative", "absolute"):
             raise VlaBenchError(f"unknown CALVIN action_mode {action_mode!r}; choose relative or absolute")
         self.config = config
         self.cameras = camera_names(config.cameras)
         self.action_spec = RELATIVE_SPEC if action_mode == "relative" else ABSOLUTE_SPEC
-        self.sim = CalvinSim(scene=scene, cameras=self.cameras, image_size=config.image_size, renderer=renderer)
+        self.sim = CalvinSim(scene=scene, cameras=self.cameras, image_size=config.image_size, renderer=renderer,
+                             fresh_physics=fresh_physics)
         self.tasks = oracle.load_tasks()
         self.episode: EpisodeSpec | None = None
 

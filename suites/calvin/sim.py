@@ -5,6 +5,13 @@
 @797142c bit for bit with PyBullet 3.2.7 in DIRECT mode (TinyRenderer images); official datasets and
 evaluations render with EGL, which is not pixel-identical (spec §4.3).
 
+Episode independence (``fresh_physics=True``, the default): every reset after the first rebuilds the world
+(``resetSimulation`` + the construction calls of spec §1, same client), so each episode starts exactly as the
+official env's first reset in a fresh process: no contact caches, block velocities, button "was pressed"
+flag or stored gripper action carried over from earlier episodes (spec §7.3). Body uids are unchanged.
+``fresh_physics=False`` keeps one world for the whole process, as upstream's evaluation loop does; results then
+depend on which episodes ran before in the same process (worker count, order, resume).
+
 Public methods (the scripted expert may use all of them):
   reset(robot_obs=None, scene_obs=None) -> obs dict   official reset (scene, robot, one physics step)
   step(action) -> obs dict                            7-d relative array; (pos, orn, gripper) absolute
@@ -69,7 +76,7 @@ class _Camera:
 
 class CalvinSim:
     def __init__(self, scene: str = "D", cameras=CAMERAS, image_size: int | None = None, root: Path | None = None,
-                 renderer: str = "tiny"):
+                 renderer: str = "tiny", fresh_physics: bool = True):
         if renderer not in RENDERERS:
             raise VlaBenchError(f"unknown CALVIN renderer {renderer!r}; choose one of {', '.join(RENDERERS)}")
         self.renderer = renderer
@@ -88,16 +95,25 @@ class CalvinSim:
         self.cameras = tuple(cameras)
         cam_dir = self.root / "conf" / "cameras" / "cameras"
         self._cams = {c: _Camera(_load_yaml(cam_dir / f"{c}.yaml"), image_size) for c in self.cameras}
+        self.fresh_physics = bool(fresh_physics)
+        self._used = False  # the world has been stepped since it was built
         self._build()
 
     # ---------------------------------------------------------------- construction (spec §1, §2.2, §3.3)
     def _build(self) -> None:
         if self.renderer == "egl":
             # As upstream: DIRECT with the largest camera size, then the EGL plugin (spec §1, §4.3).
-            self.p = p = BulletClient(connection_mode=pb.DIRECT, options="--width=200 --height=200")
+            self.p = BulletClient(connection_mode=pb.DIRECT, options="--width=200 --height=200")
             self._load_egl()
         else:
-            self.p = p = BulletClient(connection_mode=pb.DIRECT)
+            self.p = BulletClient(connection_mode=pb.DIRECT)
+        self._build_world()
+
+    def _build_world(self) -> None:
+        """Spec §1 steps 2-7 on the connected client. Called again by a fresh-physics reset: resetSimulation
+        drops every body, constraint, contact manifold and broadphase pair, and the identical reload then gives
+        bit-for-bit the world of a new client (measured; restoreState of a construction snapshot is not exact)."""
+        p = self.p
         p.resetSimulation()
         p.setPhysicsEngineParameter(deterministicOverlappingPairs=1)
         p.setTimeStep(1.0 / 240.0)
@@ -182,7 +198,7 @@ class CalvinSim:
         self.button_threshold = sum(self.joint_limits[self.button]) / 2
         self.switch_threshold = sum(self.joint_limits[self.switch]) / 2
         self.button_state, self.switch_state = 0, 0
-        self._button_prev = False  # "was pressed at the previous update": set at construction, kept over resets
+        self._button_prev = False  # "was pressed at the previous update": set at construction, not by resets
         self.plane = p.loadURDF(str(self.data / "plane" / "plane.urdf"))
         self.surfaces = surfaces
 
@@ -250,7 +266,12 @@ class CalvinSim:
                 return
 
     def reset(self, robot_obs=None, scene_obs=None, seed: int = 0) -> dict:
-        """Official reset: scene (from scene_obs, else random non-overlapping blocks), robot, 1 physics step."""
+        """Official reset: scene (from scene_obs, else random non-overlapping blocks), robot, 1 physics step.
+
+        With ``fresh_physics`` a world that has been stepped is rebuilt first (see the module docstring)."""
+        if self.fresh_physics and self._used:
+            self._build_world()  # also restores the construction-time gripper action (+1) and button flag
+        self._used = True  # the reset below steps the world
         if scene_obs is not None:
             self._reset_scene(scene_obs)
         else:
@@ -267,6 +288,7 @@ class CalvinSim:
 
     def step_physics(self, render: bool = True) -> dict:
         """The part of a step after the motor commands: 8 substeps, scene update, observation."""
+        self._used = True
         for _ in range(ACTION_REPEAT):
             self.p.stepSimulation()
         self._update_scene()
