@@ -14,7 +14,8 @@ import tempfile
 import time
 
 from vla_bench import registry
-from vla_bench.runner import EvalConfig, Job, evaluate, run_episode
+from vla_bench.episode import Job, run_episode
+from vla_bench.runner import EvalConfig, evaluate
 from vla_bench.suite import EnvConfig
 
 

@@ -3,7 +3,7 @@ import numpy as np
 import pytest
 
 from vla_bench import registry
-from vla_bench.runner import Job, run_episode
+from vla_bench.episode import Job, run_episode
 from vla_bench.suite import EnvConfig
 from vla_bench.testing import ToyEnv, ToySuite
 from vla_bench.types import ActionSpec, VlaBenchError

@@ -9,9 +9,9 @@ import pytest
 pytest.importorskip("pybullet")
 os.environ.setdefault("VLA_BENCH_ASSETS", os.path.join(os.path.dirname(__file__), "..", "..", "shared", "assets"))
 
-from vla_bench.adapters.calvin_expert import CalvinExpertPolicy  # noqa: E402
+from vla_bench.suites.calvin.expert import CalvinExpertPolicy  # noqa: E402
 from vla_bench.registry import make_policy  # noqa: E402
-from vla_bench.runner import Job, run_episode  # noqa: E402
+from vla_bench.episode import Job, run_episode  # noqa: E402
 from vla_bench.suite import EnvConfig  # noqa: E402
 from vla_bench.suites.calvin import CalvinSuite  # noqa: E402
 from vla_bench.types import VlaBenchError  # noqa: E402

@@ -37,6 +37,20 @@ def test_protocol_fingerprint_tracks_constants():
     assert a.fingerprint() == EvalProtocol("x", "s", "1", {"max_steps": 10}).fingerprint()
     assert a.fingerprint() != EvalProtocol("x", "s", "1", {"max_steps": 11}).fingerprint()
     assert a.fingerprint() != EvalProtocol("x", "s", "1", {"max_steps": 10}, deviations=("egl",)).fingerprint()
+    # the typed fields the runner acts on are part of what a number means
+    assert a.fingerprint() != EvalProtocol("x", "s", "1", {"max_steps": 10}, control_hz=20).fingerprint()
+    assert a.fingerprint() != EvalProtocol("x", "s", "1", {"max_steps": 10},
+                                           reset_policy_each_subtask=True).fingerprint()
+    with pytest.raises(ValueError, match="control_hz"):
+        EvalProtocol("x", "s", "1", control_hz=0)
+
+
+def test_complex_and_string_actions_are_rejected():
+    spec = ActionSpec(dim=2, low=(-1, -1), high=(1, 1))
+    for bad in (np.array([1 + 2j, 0]), np.array(["1", "2"]), [object(), 1]):
+        with pytest.raises(ActionError, match="not numeric"):
+            spec.validate(bad)
+    assert spec.validate(np.array([1, 0], dtype=np.int32)).dtype == np.float64
 
 
 def test_wilson_matches_textbook_values():

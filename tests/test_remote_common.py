@@ -6,7 +6,7 @@ from vla_bench.adapters.common import (
     ActionQueue, ObservationHistory, OpenLoopChunks, TemporalEnsemble, wrap_chunking,
 )
 from vla_bench.policy import BasePolicy
-from vla_bench.runner import Job, run_episode
+from vla_bench.episode import Job, run_episode
 from vla_bench.suite import EnvConfig
 from vla_bench.testing import ToyExpert, ToySuite
 from vla_bench.types import ActionSpec, EpisodeSpec, Observation, VlaBenchError

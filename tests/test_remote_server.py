@@ -11,7 +11,7 @@ from vla_bench.adapters.remote import protocol as P
 from vla_bench.adapters.remote.client import _LEGACY, RemotePolicy, RemotePolicyError
 from vla_bench.adapters.remote.server import PolicyServer
 from vla_bench.policy import BasePolicy
-from vla_bench.runner import Job, run_episode
+from vla_bench.episode import Job, run_episode
 from vla_bench.testing import ToyExpert, ToySuite
 from vla_bench.types import ActionSpec, EpisodeSpec, Observation
 from vla_bench.suite import EnvConfig

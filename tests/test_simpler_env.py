@@ -10,7 +10,7 @@ if importlib.util.find_spec("mani_skill") is None:  # not imported here: the sui
     pytest.skip("mani_skill (the simpler extra) is not installed", allow_module_level=True)
 
 from vla_bench.registry import make_policy, make_suite  # noqa: E402
-from vla_bench.runner import Job, run_episode  # noqa: E402
+from vla_bench.episode import Job, run_episode  # noqa: E402
 from vla_bench.suite import EnvConfig  # noqa: E402
 from vla_bench.types import EpisodeSpec, VlaBenchError  # noqa: E402
 

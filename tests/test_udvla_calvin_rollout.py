@@ -7,7 +7,7 @@ pytest.importorskip("torch")
 pytestmark = [pytest.mark.udvla, pytest.mark.calvin]
 
 from vla_bench.registry import make_policy, make_suite  # noqa: E402
-from vla_bench.runner import Job, run_episode  # noqa: E402
+from vla_bench.episode import Job, run_episode  # noqa: E402
 from vla_bench.suite import EnvConfig  # noqa: E402
 
 

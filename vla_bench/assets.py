@@ -8,6 +8,7 @@ import tarfile
 import tempfile
 import urllib.request
 from dataclasses import dataclass, field
+from functools import lru_cache
 from pathlib import Path
 
 from vla_bench.types import VlaBenchError
@@ -15,9 +16,10 @@ from vla_bench.types import VlaBenchError
 ENV_VAR = "VLA_BENCH_ASSETS"
 
 
-def cache_dir() -> Path:
+def cache_dir(kind: str = "assets") -> Path:
+    """The user cache folder for ``kind`` (assets, sequences, rng states...): ``$XDG_CACHE_HOME/vla-bench``."""
     base = os.environ.get("XDG_CACHE_HOME") or os.path.join(os.path.expanduser("~"), ".cache")
-    return Path(base) / "vla-bench" / "assets"
+    return Path(base) / "vla-bench" / kind
 
 
 @dataclass(frozen=True)
@@ -49,12 +51,11 @@ def register_pack(pack: AssetPack) -> None:
 
 
 def known_packs() -> dict[str, AssetPack]:
-    # Importing suite metadata modules registers their packs; none of them import a simulator.
-    for mod in ("vla_bench.suites.calvin.assets", "vla_bench.suites.simpler.assets", "vla_bench.adapters.udvla.assets"):
-        try:
-            __import__(mod)
-        except ImportError:
-            pass
+    """Every registered pack. Suites and adapters register theirs in their ``assets`` module, which the
+    registry imports for every known suite/policy package (none of them imports a simulator)."""
+    from vla_bench import registry
+
+    registry.import_asset_modules()
     return dict(_PACKS)
 
 
@@ -86,12 +87,19 @@ def resolve(pack: AssetPack) -> Path:
     )
 
 
-def sha256_file(path: Path) -> str:
+@lru_cache(maxsize=4096)
+def _sha256(path: str, size: int, mtime_ns: int) -> str:
     h = hashlib.sha256()
     with open(path, "rb") as f:
         for block in iter(lambda: f.read(1 << 20), b""):
             h.update(block)
     return h.hexdigest()
+
+
+def sha256_file(path: Path | str) -> str:
+    """SHA-256 of a file, cached per process by (path, size, mtime)."""
+    st = os.stat(path)
+    return _sha256(str(path), st.st_size, st.st_mtime_ns)
 
 
 def verify(pack: AssetPack, folder: Path) -> dict[str, str]:

@@ -7,7 +7,7 @@ from __future__ import annotations
 
 import math
 from collections import defaultdict
-from dataclasses import asdict, dataclass
+from dataclasses import dataclass
 from typing import Iterable
 
 from vla_bench.types import EpisodeResult
@@ -116,17 +116,4 @@ def chain_metrics(results: Iterable[EpisodeResult], chain_len: int = 5,
     return ChainMetrics(n, in_a_row, avg, ci, per, sum(r.error is not None for r in rs))
 
 
-def summarize(suite: str, results: list[EpisodeResult], chain_len: int = 5) -> dict:
-    """The metrics a report shows for one run, as plain data."""
-    out = {"n": len(results), "success": success_rate(results).to_dict(),
-           "errors": sum(r.error is not None for r in results),
-           "per_task": {k: v.to_dict() for k, v in sorted(per_task(results).items())}}
-    if suite == "calvin":
-        out["chain"] = chain_metrics(results, chain_len).to_dict()
-    flags = sorted({k for r in results for k, v in r.metrics.items() if isinstance(v, bool)})
-    out["flags"] = {k: flag_rate(results, k).to_dict() for k in flags}
-    return out
-
-
-__all__ = ["wilson", "Rate", "success_rate", "per_task", "flag_rate", "chain_metrics", "ChainMetrics",
-           "summarize", "asdict"]
+__all__ = ["wilson", "Rate", "success_rate", "per_task", "flag_rate", "chain_metrics", "ChainMetrics"]

@@ -1,12 +1,11 @@
 """The Policy contract and a small base class with the defaults most adapters want."""
 from __future__ import annotations
 
-import dataclasses
 from typing import Any, Protocol, runtime_checkable
 
 import numpy as np
 
-from vla_bench.types import ActionSpec, EpisodeSpec, Observation
+from vla_bench.types import ActionSpec, Configurable, EpisodeSpec, Observation, VlaBenchError, redact
 
 
 @runtime_checkable
@@ -17,19 +16,30 @@ class Policy(Protocol):
 
     ``privileged``: the policy reads ``Observation.privileged`` (scripted experts only).
     ``cameras``: the cameras it needs (None = the suite's official ones, () = none).
+    ``image_size``: the square size it wants images resized to by the env (None = the suite's own; any
+    other value changes pixels and is recorded as a deviation).
+    ``config()``: what the manifest records about it as built; ``close()`` frees its resources.
     """
 
     name: str
     privileged: bool
     cameras: tuple[str, ...] | None
+    image_size: int | None
 
     def reset(self, episode: EpisodeSpec, action_spec: ActionSpec) -> None: ...
 
     def act(self, obs: Observation) -> np.ndarray: ...
 
+    def act_batch(self, observations: list[Observation]) -> list[np.ndarray]: ...
 
-class BasePolicy:
-    """Defaults: official cameras, no privileged state, a sequential ``act_batch`` and a config dict."""
+    def config(self) -> dict[str, Any]: ...
+
+    def close(self) -> None: ...
+
+
+class BasePolicy(Configurable):
+    """Defaults: official cameras, no privileged state, a sequential ``act_batch``; the constructor's
+    options are recorded automatically for the manifest."""
 
     name = "policy"
     privileged = False
@@ -48,16 +58,51 @@ class BasePolicy:
         return [self.act(o) for o in observations]
 
     def config(self) -> dict[str, Any]:
-        """What the manifest records about this policy (constructor options)."""
-        cfg = getattr(self, "cfg", None)
-        if dataclasses.is_dataclass(cfg):
-            return dataclasses.asdict(cfg)
-        return dict(getattr(self, "_options", {}))
+        """What the manifest records about this policy: its constructor options (secrets redacted)."""
+        return self.options()
 
     def close(self) -> None:
         pass
 
 
-def policy_config(policy: Any) -> dict[str, Any]:
-    fn = getattr(policy, "config", None)
-    return fn() if callable(fn) else {}
+class _Adapted(BasePolicy):
+    """Wraps a duck-typed object that has ``reset``/``act`` but not the optional members."""
+
+    def __init__(self, inner: Any):
+        self._options = {}
+        self.inner = inner
+        for attr in ("name", "privileged", "cameras", "image_size"):
+            if hasattr(inner, attr):
+                setattr(self, attr, getattr(inner, attr))
+
+    def reset(self, episode: EpisodeSpec, action_spec: ActionSpec) -> None:
+        super().reset(episode, action_spec)
+        self.inner.reset(episode, action_spec)
+
+    def act(self, obs: Observation) -> np.ndarray:
+        return self.inner.act(obs)
+
+    def act_batch(self, observations: list[Observation]) -> list[np.ndarray]:
+        fn = getattr(self.inner, "act_batch", None)
+        return fn(observations) if callable(fn) else [self.inner.act(o) for o in observations]
+
+    def config(self) -> dict[str, Any]:
+        fn = getattr(self.inner, "config", None)
+        return redact(dict(fn())) if callable(fn) else {}
+
+    def close(self) -> None:
+        fn = getattr(self.inner, "close", None)
+        if callable(fn):
+            fn()
+
+
+def as_policy(obj: Any, name: str) -> Policy:
+    """``obj`` as a full Policy: an object with every member passes through; one with just ``reset`` and
+    ``act`` gets the defaults; anything else is refused with what is missing."""
+    missing = [m for m in ("reset", "act") if not callable(getattr(obj, m, None))]
+    if missing:
+        raise VlaBenchError(f"policy {name!r} ({type(obj).__name__}) is not a policy: it has no "
+                            f"{' and no '.join(missing)} method (see README: Evaluating your own policy)")
+    if isinstance(obj, Policy):
+        return obj
+    return _Adapted(obj)

@@ -25,7 +25,7 @@ _BUILTIN_POLICIES: dict[str, str] = {
     "random": "vla_bench.adapters.baselines:RandomPolicy",
     "zero": "vla_bench.adapters.baselines:ZeroPolicy",
     "replay": "vla_bench.adapters.baselines:ReplayPolicy",
-    "calvin-expert": "vla_bench.adapters.calvin_expert:CalvinExpertPolicy",
+    "calvin-expert": "vla_bench.suites.calvin.expert:CalvinExpertPolicy",
     "libero-expert": "vla_bench.suites.libero.expert:LiberoExpertPolicy",
     "simpler-expert": "vla_bench.suites.simpler.expert:SimplerExpertPolicy",
     "udvla": "vla_bench.adapters.udvla.policy:UDVLAPolicy",
@@ -134,8 +134,33 @@ def make_suite(name: str, **options: Any) -> Any:
     return suite
 
 
+def import_asset_modules() -> None:
+    """Import the ``assets`` module of every built-in suite and policy package (they register asset packs)."""
+    seen = set()
+    for target in list(_BUILTIN_SUITES.values()) + list(_BUILTIN_POLICIES.values()):
+        module = target.partition(":")[0]
+        for package in (module, module.rsplit(".", 1)[0]):
+            if package in seen or package in ("vla_bench.suites", "vla_bench.adapters"):
+                continue
+            seen.add(package)
+            try:
+                importlib.import_module(f"{package}.assets")
+            except ImportError:
+                pass
+
+
+def suite_class(name: str) -> Any | None:
+    """The suite's class (or factory) without building it, or None when it cannot be imported here."""
+    try:
+        return resolve("suite", name)
+    except VlaBenchError:
+        return None
+
+
 def make_policy(name: str, **options: Any) -> Any:
-    policy = _construct("policy", name, resolve("policy", name), options)
+    from vla_bench.policy import as_policy
+
+    policy = as_policy(_construct("policy", name, resolve("policy", name), options), name)
     if not getattr(policy, "name", None) or getattr(policy, "name") == "policy":
         try:
             policy.name = name
@@ -145,16 +170,30 @@ def make_policy(name: str, **options: Any) -> Any:
 
 
 def parse_options(items: list[str] | None, what: str = "option") -> dict[str, Any]:
-    """Parse ``key=value`` strings; values are read as YAML scalars (numbers, bools, lists)."""
+    """Parse ``key=value`` strings; values are read as YAML scalars (numbers, bools, lists).
+
+    Values that must stay strings do: secrets (``api_key=0123`` is not the octal 83) and digit strings with
+    a leading zero. A malformed list or map (``seed=[1,2``) is an error, not a string."""
+    import re
+
     import yaml
+
+    from vla_bench.types import SECRET_NAME
 
     out: dict[str, Any] = {}
     for item in items or []:
         key, sep, value = item.partition("=")
         if not sep or not key:
             raise VlaBenchError(f"bad {what} {item!r}: write it as key=value")
+        key = key.replace("-", "_")
+        if value == "" or SECRET_NAME.search(key) or re.fullmatch(r"[+-]?0[0-9_]+", value):
+            out[key] = value
+            continue
         try:
-            out[key.replace("-", "_")] = yaml.safe_load(value) if value != "" else ""
-        except yaml.YAMLError:
-            out[key.replace("-", "_")] = value
+            out[key] = yaml.safe_load(value)
+        except yaml.YAMLError as exc:
+            if value.lstrip()[:1] in "[{":
+                raise VlaBenchError(f"bad {what} {item!r}: {value!r} is not a valid list or map "
+                                    f"({str(exc).splitlines()[0]})") from None
+            out[key] = value
     return out

@@ -1,5 +1,9 @@
-"""Result tables in the layouts of the UD-VLA paper (CALVIN, LIBERO, SimplerEnv), with Wilson intervals,
-the published reference rows, and every protocol deviation printed under the table it affects."""
+"""Result tables in the layout each suite declares (``Suite.report``), with Wilson intervals, the published
+reference rows, every protocol deviation and warning printed under the table it affects.
+
+Nothing here names a suite: a run's manifest says which suite made it, the suite's class says how its
+report looks, and a suite that declares nothing gets ``suite.default_layout``.
+"""
 from __future__ import annotations
 
 import json
@@ -10,19 +14,16 @@ from typing import Any
 
 import pandas as pd
 
+from vla_bench import registry
 from vla_bench.metrics import Rate, chain_metrics, flag_rate, per_task, success_rate
 from vla_bench.store import load_run
+from vla_bench.suite import Column, ReportLayout, default_layout
+from vla_bench.suite import Table as TableLayout
 from vla_bench.types import EpisodeResult, VlaBenchError
 
 REFERENCE_DIR = Path(__file__).resolve().parent.parent / "results" / "reference"
-CALVIN_SPLITS = {"ABCD_D": "ABCD→D", "ABC_D": "ABC→D", "D_D": "D→D"}
-LIBERO_COLUMNS = {"libero_spatial": "Spatial", "libero_object": "Object", "libero_goal": "Goal",
-                  "libero_10": "Long", "libero_90": "LIBERO-90"}
-SIMPLER_COLUMNS = {"PutSpoonOnTableClothInScene-v1": "Put Spoon", "PutCarrotOnPlateInScene-v1": "Put Carrot",
-                   "StackGreenCubeOnYellowCubeBakedTexInScene-v1": "Stack Block",
-                   "PutEggplantInBasketScene-v1": "Put Eggplant"}
-SIMPLER_REF = {"spoon": "Put Spoon", "carrot": "Put Carrot", "block": "Stack Block", "eggplant": "Put Eggplant",
-               "overall": "Overall"}
+EMPTY = "–"
+SCHEMA_VERSION = 1
 
 
 @dataclass
@@ -39,12 +40,21 @@ class Run:
     def label(self) -> str:
         return self.manifest.get("label") or self.manifest["policy"]
 
+    @property
+    def warnings(self) -> list[str]:
+        return list(self.manifest.get("warnings") or (self.manifest.get("protocol") or {}).get("warnings") or [])
+
 
 @dataclass
 class Table:
+    """A built table: ``frame`` holds the formatted cells; ``data`` the same rows as numbers
+    (``{value, lo, hi, n, k}`` per cell) for JSON."""
+
     name: str
     frame: pd.DataFrame
     notes: list[str] = field(default_factory=list)
+    title: str = ""
+    data: list[dict[str, Any]] = field(default_factory=list)
 
 
 def load_runs(paths: list[str | Path]) -> list[Run]:
@@ -55,11 +65,17 @@ def load_runs(paths: list[str | Path]) -> list[Run]:
     return runs
 
 
-def _merge(runs: list[Run], key) -> dict[Any, list[EpisodeResult]]:
-    """Group runs by table cell; runs sharing a cell (cluster shards) must share the protocol fingerprint."""
-    cells: dict[Any, list[Run]] = defaultdict(list)
+def layout_of(run: Run) -> ReportLayout:
+    cls = registry.suite_class(run.manifest.get("suite_ref") or run.suite)
+    layout = getattr(cls, "report", None) if cls is not None else None  # an uninstalled suite: generic
+    return layout if isinstance(layout, ReportLayout) else default_layout(run.suite)
+
+
+def _merge(runs: list[Run]) -> dict[tuple[str, str], list[EpisodeResult]]:
+    """Group runs by (label, split); runs sharing a cell (cluster shards) must share the protocol fingerprint."""
+    cells: dict[tuple[str, str], list[Run]] = defaultdict(list)
     for r in runs:
-        cells[key(r)].append(r)
+        cells[(r.label, r.manifest["split"])].append(r)
     out = {}
     for k, rs in cells.items():
         fps = {r.manifest.get("protocol_fingerprint") for r in rs}
@@ -78,12 +94,130 @@ def _merge(runs: list[Run], key) -> dict[Any, list[EpisodeResult]]:
     return out
 
 
-def _cell(rate: Rate | None, pct: bool, ci: bool, digits: int = 3) -> str:
-    return "–" if rate is None or not rate.n else rate.fmt(pct=pct, digits=digits, ci=ci)
+def _rate_cell(rate: Rate | None, pct: bool, ci: bool) -> tuple[str, dict | None]:
+    if rate is None or not rate.n:
+        return EMPTY, None
+    lo, hi = rate.ci
+    return rate.fmt(pct=pct, digits=3, ci=ci), {"value": rate.value, "lo": lo, "hi": hi, "n": rate.n,
+                                                 "successes": rate.k}
 
 
-def _deviation_notes(runs: list[Run]) -> list[str]:
+def _value_text(v: float, col: Column) -> str:
+    if col.metric == "avg_len":
+        return f"{v:.2f}"
+    return f"{100 * v:.1f}%" if col.pct else f"{v:.3f}"
+
+
+def _column_cell(col: Column, results: list[EpisodeResult], done: dict[str, dict | None], ci: bool,
+                 chain_length: int) -> tuple[Any, dict | None]:
+    rs = [e for e in results if col.task is None or e.task == col.task]
+    metric = col.metric
+    if metric == "n":
+        return len(rs), {"value": len(rs)}
+    if metric == "errors":
+        n = sum(e.error is not None for e in rs)
+        return n, {"value": n}
+    if metric == "mean":
+        vals = [done.get(t) for t in col.of]
+        if not vals or any(v is None for v in vals):
+            return EMPTY, None
+        mean = sum(v["value"] for v in vals) / len(vals)
+        return _value_text(mean, col), {"value": mean, "of": list(col.of)}
+    if not rs:
+        return EMPTY, None
+    if metric == "success":
+        return _rate_cell(success_rate(rs), col.pct, ci and col.ci)
+    if metric.startswith("flag:"):
+        return _rate_cell(flag_rate(rs, metric[5:]), col.pct, ci and col.ci)
+    if metric.startswith("chain:"):
+        m = chain_metrics(rs, chain_length)
+        return _rate_cell(m.in_a_row[int(metric[6:]) - 1], col.pct, ci and col.ci)
+    if metric == "avg_len":
+        m = chain_metrics(rs, chain_length)
+        lo, hi = m.avg_len_ci
+        text = f"{m.avg_len:.2f}" + (f" [{lo:.2f}, {hi:.2f}]" if ci and col.ci else "")
+        return text, {"value": m.avg_len, "lo": lo, "hi": hi, "n": m.n}
+    raise VlaBenchError(f"report layout: unknown metric {metric!r} in column {col.title!r}")
+
+
+def reference_frame(layout: ReportLayout) -> pd.DataFrame | None:
+    if not layout.reference_csv:
+        return None
+    path = Path(layout.reference_csv)
+    path = path if path.is_absolute() else REFERENCE_DIR / path
+    return pd.read_csv(path) if path.exists() else None
+
+
+def _summary(spec: TableLayout, layout: ReportLayout, cells, reference: bool, ci: bool) -> Table:
+    titles = layout.split_titles
+    rows: list[dict[str, Any]] = []
+    data: list[dict[str, Any]] = []
+    groups: dict[tuple, list[tuple[str, list[EpisodeResult]]]] = defaultdict(list)
+    for (label, split), results in cells.items():
+        groups[(label, split) if spec.split_column else (label,)].append((split, results))
+    for key, parts in groups.items():
+        row: dict[str, Any] = {"Method": key[0]}
+        drow: dict[str, Any] = {"Method": key[0]}
+        if spec.split_column:
+            row[spec.split_column] = titles.get(key[1], key[1])
+            drow["split"] = key[1]
+        done: dict[str, dict | None] = {}
+        for col in spec.columns:
+            results = [e for split, rs in parts if col.split is None or split == col.split for e in rs]
+            text, num = _column_cell(col, results, done, ci, layout.chain_length)
+            row[col.title], drow[col.title] = text, num
+            done[col.title] = num
+        rows.append(row)
+        data.append(drow)
+    if reference and spec.reference:
+        ref = reference_frame(layout)
+        for _, r in (ref.iterrows() if ref is not None else ()):
+            row = {"Method": f"{r['method']} (paper)"}
+            drow = {"Method": r["method"], "published": True}
+            if spec.split_column:
+                split = str(r[layout.reference_split]) if layout.reference_split else ""
+                row[spec.split_column] = titles.get(split, split)
+                drow["split"] = split
+            for col in spec.columns:
+                v = r[col.reference] if col.reference and col.reference in r else None
+                ok = v is not None and pd.notna(v)
+                row[col.title] = _value_text(float(v), col) if ok else ("" if col.metric == "n" else EMPTY)
+                drow[col.title] = {"value": float(v)} if ok else None
+            rows.append(row)
+            data.append(drow)
+    frame = pd.DataFrame(rows)
+    for col in spec.columns:  # a split nobody ran and nobody published has no column
+        if col.title in frame and col.split and not col.reference and (frame[col.title] == EMPTY).all():
+            frame = frame.drop(columns=col.title)
+    return Table(spec.name, frame, [], spec.title, data)
+
+
+def _breakdown(spec: TableLayout, layout: ReportLayout, cells, ci: bool) -> Table:
+    titles = layout.split_titles
+    rows, data = [], []
+    for (label, split), results in cells.items():
+        if spec.kind == "per_subtask":
+            m = chain_metrics(results, layout.chain_length)
+            items = [(name, m.per_subtask[name]) for name in sorted(m.per_subtask)]
+            head = "Subtask"
+        else:
+            items = list(per_task(results).items())
+            head = "Task"
+        for name, rate in items:
+            text, num = _rate_cell(rate, True, ci)
+            base = {"Method": label, spec.split_column or "Split": titles.get(split, split), head: name}
+            if spec.kind == "per_subtask":
+                rows.append({**base, "Success": text, "Successes": rate.k, "Attempts": rate.n})
+            else:
+                rows.append({**base, "Success": text, "N": rate.n})
+            data.append({**base, "split": split, "Success": num})
+    return Table(spec.name, pd.DataFrame(rows), [], spec.title, data)
+
+
+def _run_notes(runs: list[Run]) -> list[str]:
     notes = []
+    for w in dict.fromkeys(w for r in runs for w in r.warnings):
+        notes.append(w)
     for r in runs:
         devs = r.manifest.get("deviations") or []
         if devs:
@@ -97,124 +231,30 @@ def _deviation_notes(runs: list[Run]) -> list[str]:
     return notes
 
 
-def _reference(name: str) -> pd.DataFrame | None:
-    path = REFERENCE_DIR / f"{name}.csv"
-    return pd.read_csv(path) if path.exists() else None
+def _ci_note(spec: TableLayout) -> str:
+    metrics = {c.metric for c in spec.columns if c.ci}
+    parts = []
+    if any(m == "success" or m.startswith(("chain:", "flag:")) for m in metrics):
+        parts.append("rate [Wilson 95% CI]")
+    if "avg_len" in metrics:
+        parts.append("Avg. Len. [normal 95% CI]")
+    return ("Cells: " + "; ".join(parts) + ".") if parts else ""
 
 
-def calvin_tables(runs: list[Run], reference: bool, ci: bool) -> list[Table]:
-    cells = _merge(runs, lambda r: (r.label, r.manifest["split"]))
-    rows, sub_rows = [], []
-    for (label, split), results in cells.items():
-        m = chain_metrics(results)
-        row = {"Method": label, "Task": CALVIN_SPLITS.get(split, split)}
-        for i, rate in enumerate(m.in_a_row, 1):
-            row[str(i)] = _cell(rate, False, ci)
-        row["Avg. Len."] = f"{m.avg_len:.2f}" + (f" [{m.avg_len_ci[0]:.2f}, {m.avg_len_ci[1]:.2f}]" if ci else "")
-        row["N"] = m.n
-        rows.append(row)
-        for name, rate in sorted(m.per_subtask.items()):
-            sub_rows.append({"Method": label, "Task": CALVIN_SPLITS.get(split, split), "Subtask": name,
-                             "Success": _cell(rate, True, ci), "Successes": rate.k, "Attempts": rate.n})
-    if reference:
-        ref = _reference("calvin")
-        if ref is not None:
-            for _, r in ref.iterrows():
-                row = {"Method": f"{r['method']} (paper)", "Task": CALVIN_SPLITS.get(r["split"], r["split"])}
-                for i in range(1, 6):
-                    row[str(i)] = f"{r[f'task{i}']:.3f}" if pd.notna(r[f"task{i}"]) else "–"
-                row["Avg. Len."] = f"{r['avg_len']:.2f}" if pd.notna(r["avg_len"]) else "–"
-                row["N"] = ""
-                rows.append(row)
-    notes = _deviation_notes(runs)
-    return [Table("calvin", pd.DataFrame(rows), notes + ["Cells: rate [Wilson 95% CI]; Avg. Len. [normal 95% CI]."
-                                                         if ci else ""]),
-            Table("calvin_per_subtask", pd.DataFrame(sub_rows))]
-
-
-def libero_tables(runs: list[Run], reference: bool, ci: bool) -> list[Table]:
-    cells = _merge(runs, lambda r: (r.label, r.manifest["split"]))
-    by_label: dict[str, dict[str, list[EpisodeResult]]] = defaultdict(dict)
-    for (label, split), results in cells.items():
-        by_label[label][split] = results
-    rows, task_rows = [], []
-    for label, splits in by_label.items():
-        row = {"Method": label}
-        rates = []
-        for split, col in LIBERO_COLUMNS.items():
-            if split in splits:
-                rate = success_rate(splits[split])
-                row[col] = _cell(rate, True, ci)
-                if split != "libero_90":
-                    rates.append(rate)
-                for task, trate in per_task(splits[split]).items():
-                    task_rows.append({"Method": label, "Suite": col, "Task": task,
-                                      "Success": _cell(trate, True, ci), "N": trate.n})
-            elif split != "libero_90":
-                row[col] = "–"
-        if len(rates) == 4:
-            row["Average"] = f"{100 * sum(r.value for r in rates) / 4:.1f}%"
+def suite_tables(layout: ReportLayout, runs: list[Run], reference: bool = False, ci: bool = True) -> list[Table]:
+    """The tables of one suite's runs, in the suite's layout."""
+    cells = _merge(runs)
+    out = []
+    run_notes = _run_notes(runs)
+    for spec in layout.tables:
+        if spec.kind == "summary":
+            table = _summary(spec, layout, cells, reference, ci)
+            table.notes = run_notes + ([_ci_note(spec)] if ci else []) + list(spec.notes)
         else:
-            row["Average"] = "–"
-        rows.append(row)
-    if reference:
-        ref = _reference("libero")
-        if ref is not None:
-            for _, r in ref.iterrows():
-                rows.append({"Method": f"{r['method']} (paper)",
-                             **{c: (f"{100 * r[k]:.1f}%" if pd.notna(r[k]) else "–")
-                                for k, c in (("spatial", "Spatial"), ("object", "Object"), ("goal", "Goal"),
-                                             ("long", "Long"), ("average", "Average"))}})
-    frame = pd.DataFrame(rows)
-    cols = ["Method"] + [c for c in ("Spatial", "Object", "Goal", "Long", "Average", "LIBERO-90") if c in frame]
-    notes = _deviation_notes(runs) + (["Cells: success rate [Wilson 95% CI]; Average = mean of the four suites."]
-                                      if ci else [])
-    return [Table("libero", frame[cols], notes), Table("libero_per_task", pd.DataFrame(task_rows))]
-
-
-def simpler_tables(runs: list[Run], reference: bool, ci: bool) -> list[Table]:
-    cells = _merge(runs, lambda r: (r.label, r.manifest["split"]))
-    rows, grasp_rows = [], []
-    for (label, split), results in cells.items():
-        row, grow = {"Method": label}, {"Method": label}
-        tasks = per_task(results)
-        vals = []
-        for task, col in SIMPLER_COLUMNS.items():
-            rate = tasks.get(task)
-            row[col] = _cell(rate, True, ci)
-            if rate is not None and rate.n:
-                vals.append(rate.value)
-            g = flag_rate([e for e in results if e.task == task], "grasped")
-            grow[col] = _cell(g, True, ci)
-        row["Overall"] = f"{100 * sum(vals) / len(vals):.1f}%" if len(vals) == 4 else "–"
-        g_all = flag_rate(results, "grasped")
-        grow["Overall"] = _cell(g_all, True, False)
-        rows.append(row)
-        grasp_rows.append(grow)
-    if reference:
-        ref = _reference("simpler")
-        if ref is not None:
-            for _, r in ref.iterrows():
-                rows.append({"Method": f"{r['method']} (paper)",
-                             **{c: (f"{100 * r[k]:.1f}%" if k in r and pd.notna(r[k]) else "–")
-                                for k, c in SIMPLER_REF.items()}})
-    notes = _deviation_notes(runs)
-    if any(any("stand-in" in d for d in (r.manifest.get("deviations") or [])) for r in runs):
-        notes.insert(0, "SimplerEnv numbers above were produced with stand-in asset files (see assets README): "
-                        "they are not official SimplerEnv numbers.")
-    return [Table("simpler", pd.DataFrame(rows), notes + ["Overall = mean of the four tasks."]),
-            Table("simpler_grasp", pd.DataFrame(grasp_rows), ["Grasp rate: the gripper held the source object "
-                                                              "at some step of the episode."])]
-
-
-def generic_tables(suite: str, runs: list[Run], ci: bool) -> list[Table]:
-    cells = _merge(runs, lambda r: (r.label, r.manifest["split"]))
-    rows = []
-    for (label, split), results in cells.items():
-        rate = success_rate(results)
-        rows.append({"Method": label, "Split": split, "Success": _cell(rate, True, ci), "N": rate.n,
-                     "Errors": sum(e.error is not None for e in results)})
-    return [Table(suite, pd.DataFrame(rows), _deviation_notes(runs))]
+            table = _breakdown(spec, layout, cells, ci)
+            table.notes = list(spec.notes)
+        out.append(table)
+    return out
 
 
 def build_tables(runs: list[Run], reference: bool = False, ci: bool = True) -> list[Table]:
@@ -224,21 +264,9 @@ def build_tables(runs: list[Run], reference: bool = False, ci: bool = True) -> l
     for r in runs:
         by_suite[r.suite].append(r)
     tables: list[Table] = []
-    for suite, rs in by_suite.items():
-        if suite == "calvin":
-            tables += calvin_tables(rs, reference, ci)
-        elif suite == "libero":
-            tables += libero_tables(rs, reference, ci)
-        elif suite == "simpler":
-            tables += simpler_tables(rs, reference, ci)
-        else:
-            tables += generic_tables(suite, rs, ci)
+    for rs in by_suite.values():
+        tables += suite_tables(layout_of(rs[0]), rs, reference, ci)
     return tables
-
-
-TITLES = {"calvin": "CALVIN: tasks completed in a row", "calvin_per_subtask": "CALVIN: success per subtask",
-          "libero": "LIBERO: success rate per suite", "libero_per_task": "LIBERO: success per task",
-          "simpler": "SimplerEnv-WidowX: success rate", "simpler_grasp": "SimplerEnv-WidowX: grasp rate"}
 
 
 def to_markdown(tables: list[Table]) -> str:
@@ -246,7 +274,7 @@ def to_markdown(tables: list[Table]) -> str:
     for t in tables:
         if t.frame.empty:
             continue
-        parts.append(f"### {TITLES.get(t.name, t.name)}\n\n{t.frame.to_markdown(index=False)}\n")
+        parts.append(f"### {t.title or t.name}\n\n{t.frame.to_markdown(index=False)}\n")
         notes = [n for n in t.notes if n]
         if notes:
             parts.append("\n".join(f"- {n}" for n in notes) + "\n")
@@ -254,11 +282,17 @@ def to_markdown(tables: list[Table]) -> str:
 
 
 def to_json(tables: list[Table]) -> str:
-    return json.dumps({t.name: {"rows": t.frame.to_dict(orient="records"), "notes": [n for n in t.notes if n]}
-                       for t in tables}, indent=2, default=str)
+    """``rows``: the formatted cells; ``data``: the same rows as numbers (schema ``SCHEMA_VERSION``)."""
+    return json.dumps({"schema_version": SCHEMA_VERSION,
+                       **{t.name: {"title": t.title, "rows": t.frame.to_dict(orient="records"), "data": t.data,
+                                   "notes": [n for n in t.notes if n]} for t in tables}},
+                      indent=2, default=str)
 
 
 def write_report(tables: list[Table], out_dir: Path) -> list[Path]:
+    out_dir = Path(out_dir)
+    if out_dir.exists() and not out_dir.is_dir():
+        raise VlaBenchError(f"report output {out_dir} is a file, not a folder; pass --out FOLDER")
     out_dir.mkdir(parents=True, exist_ok=True)
     paths = [out_dir / "report.md", out_dir / "report.json"]
     paths[0].write_text(to_markdown(tables))

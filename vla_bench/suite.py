@@ -1,12 +1,17 @@
-"""The Suite and episode-env contracts (typing.Protocol: suites need not inherit from anything)."""
+"""The Suite and episode-env contracts (typing.Protocol: suites need not inherit from anything), and the
+data a suite declares about its report (metric columns, reference rows, breakdowns).
+
+The core never names a suite: a suite's tables come from its ``report`` layout, so a new benchmark gets its
+table, its published rows and its deviations without a line changed here.
+"""
 from __future__ import annotations
 
-from dataclasses import dataclass
-from typing import Any, Protocol, runtime_checkable
+from dataclasses import dataclass, field
+from typing import Any, Literal, Protocol, runtime_checkable
 
 import numpy as np
 
-from vla_bench.types import ActionSpec, EpisodeSpec, EvalProtocol, Observation, StepResult
+from vla_bench.types import ActionSpec, EpisodeSpec, EvalProtocol, Observation, StepResult, VlaBenchError
 
 
 @dataclass(frozen=True)
@@ -20,6 +25,72 @@ class EnvConfig:
     privileged: bool = False
 
 
+# ------------------------------------------------------------------------------------------ report layout
+
+@dataclass(frozen=True)
+class Column:
+    """One cell of a summary row.
+
+    ``metric``: ``"success"`` (success rate), ``"chain:<i>"`` (fraction of episodes whose first i subtasks
+    succeeded), ``"avg_len"`` (mean subtasks completed, normal 95% CI), ``"flag:<key>"`` (rate of a boolean
+    per-episode metric), ``"mean"`` (mean of the columns named in ``of``; empty unless all are there),
+    ``"n"`` (episodes counted). ``split``/``task`` restrict the cell to that split's / task's episodes.
+    ``pct``: show a rate as a percentage (else a fraction with 3 digits). ``ci``: show its interval.
+    ``reference``: the column of the suite's reference CSV (fractions) holding the published value.
+    """
+
+    title: str
+    metric: str = "success"
+    split: str | None = None
+    task: str | None = None
+    of: tuple[str, ...] = ()
+    pct: bool = True
+    ci: bool = True
+    reference: str | None = None
+
+
+@dataclass(frozen=True)
+class Table:
+    """One table of a suite's report.
+
+    ``kind``: ``"summary"`` (one row per method, or per method and split when ``split_column`` is set),
+    ``"per_task"`` (success of every task) or ``"per_subtask"`` (chains: each subtask reached counts as an
+    attempt, the one that ended the chain as its failure). ``reference``: add the published rows.
+    """
+
+    name: str
+    title: str
+    kind: Literal["summary", "per_task", "per_subtask"] = "summary"
+    columns: tuple[Column, ...] = ()
+    split_column: str | None = None
+    reference: bool = False
+    notes: tuple[str, ...] = ()
+
+
+@dataclass(frozen=True)
+class ReportLayout:
+    """What a suite's report shows. ``split_titles`` renames splits in cells and column headers;
+    ``reference_csv``: a file name in ``results/reference/`` (or an absolute path) with one published row
+    per method (column ``method``; ``reference_split`` names its split column, if any)."""
+
+    tables: tuple[Table, ...]
+    split_titles: dict[str, str] = field(default_factory=dict, hash=False)
+    reference_csv: str | None = None
+    reference_split: str | None = None
+    chain_length: int = 1
+
+
+def default_layout(suite: str) -> ReportLayout:
+    """For a suite that declares nothing: success rate per method and split, and per task."""
+    return ReportLayout(tables=(
+        Table(suite, f"{suite}: success rate", columns=(Column("Success"), Column("N", "n"), Column("Errors", "errors")),
+              split_column="Split"),
+        Table(f"{suite}_per_task", f"{suite}: success per task", kind="per_task"),
+    ))
+
+
+# ------------------------------------------------------------------------------------------ contracts
+
 @runtime_checkable
 class EpisodeEnv(Protocol):
     """One simulator instance, reused across episodes (a worker builds one and resets it per episode).
@@ -28,6 +99,8 @@ class EpisodeEnv(Protocol):
     ``step(action)`` executes ONE action of ``action_spec.dim`` values. For chains (CALVIN) the env runs the
     subtask sequence itself: it checks the current subtask's success after every step, moves to the next
     subtask (``StepResult.subtask_changed``) and ends the episode at the first subtask that runs out of steps.
+    ``summary()`` after an episode: ``{"subtasks": [SubtaskResult...], "metrics": {name: JSON value}}``.
+    A bad action (shape, NaN) raises ``ActionError``; any other user mistake ``VlaBenchError``.
     """
 
     action_spec: ActionSpec
@@ -36,19 +109,24 @@ class EpisodeEnv(Protocol):
 
     def step(self, action: np.ndarray) -> StepResult: ...
 
+    def summary(self) -> dict[str, Any]: ...
+
     def close(self) -> None: ...
 
 
 @runtime_checkable
 class Suite(Protocol):
-    """A benchmark: its splits, its official episode lists and protocol, and a factory for its env.
+    """A benchmark: its splits, its official episode lists and protocol, its report, a factory for its env.
 
     Listing episodes and protocols must not import the simulator (so `vla-bench list` and reports work
-    without it); only ``make_env`` does.
+    without it); only ``make_env`` does. ``report`` is class-level data (the report reads it without
+    building the suite); ``packages`` names the distributions whose versions the manifest records.
     """
 
     name: str
     default_split: str
+    report: ReportLayout
+    packages: tuple[str, ...]
 
     def splits(self) -> list[str]: ...
 
@@ -64,8 +142,6 @@ class Suite(Protocol):
 
 
 def check_split(suite: Suite, split: str | None) -> str:
-    from vla_bench.types import VlaBenchError
-
     split = split or suite.default_split
     if split not in suite.splits():
         raise VlaBenchError(

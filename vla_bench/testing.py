@@ -2,33 +2,35 @@
 
 ``toy``: a point on a plane must visit a chain of goals (a miniature CALVIN): each subtask has a step limit,
 the chain stops at the first failure. Used as ``--suite vla_bench.testing:ToySuite``.
+
+``check_suite`` / ``check_env``: the one contract checker for every suite (like gymnasium's env checker).
 """
 from __future__ import annotations
 
+import json
 import os
 import time
 
 import numpy as np
 
 from vla_bench.policy import BasePolicy
-from vla_bench.suite import EnvConfig, check_split
+from vla_bench.suite import EnvConfig, EpisodeEnv, ReportLayout, Suite, check_split, default_layout
 from vla_bench.types import (
-    ActionSpec, EpisodeSpec, EvalProtocol, Observation, StepResult, SubtaskResult, VlaBenchError,
+    ActionError, ActionSpec, Configurable, EpisodeSpec, EvalProtocol, Observation, StepResult, SubtaskResult,
+    VlaBenchError,
 )
 
 GOALS = {"left": (-0.8, 0.0), "right": (0.8, 0.0), "up": (0.0, 0.8), "down": (0.0, -0.8)}
 
 
-class ToySuite:
+class ToySuite(Configurable):
     name = "toy"
     default_split = "main"
+    report = default_layout("toy")
+    packages = ()
 
     def __init__(self, num_episodes: int = 20, chain: int = 3, max_steps: int = 12):
-        self._options = {"num_episodes": num_episodes, "chain": chain, "max_steps": max_steps}
         self.num_episodes, self.chain, self.max_steps = num_episodes, chain, max_steps
-
-    def options(self):
-        return dict(self._options)
 
     def splits(self):
         return ["main", "other"]
@@ -52,9 +54,9 @@ class ToySuite:
         return out
 
     def protocol(self, split):
-        return EvalProtocol(suite="toy", split=check_split(self, split), version="1",
-                            constants={"max_steps": self.max_steps, "chain": self.chain,
-                                       "reset_policy_each_subtask": True})
+        return EvalProtocol(suite="toy", split=check_split(self, split), version="1", control_hz=10,
+                            reset_policy_each_subtask=True, max_steps={g: self.max_steps for g in GOALS},
+                            constants={"chain": self.chain})
 
     def make_env(self, config: EnvConfig):
         return ToyEnv(config)
@@ -87,6 +89,9 @@ class ToyEnv:
                            subtask_index=self.k, step=self.t, privileged=priv)
 
     def step(self, action) -> StepResult:
+        a = np.asarray(action, dtype=np.float64)
+        if a.shape != (3,) or not np.isfinite(a).all():
+            raise ActionError(f"toy: an action is 3 finite numbers, got shape {a.shape}")
         self.xy = np.clip(self.xy + 0.25 * np.clip(np.asarray(action)[:2], -1, 1), -1, 1)
         self.t += 1
         name = self.ep.subtasks[self.k]
@@ -118,7 +123,6 @@ class ToyExpert(BasePolicy):
     cameras = ()
 
     def __init__(self, fail_every: int = 0, chunk: int = 1, sleep: float = 0.0):
-        self._options = {"fail_every": fail_every, "chunk": chunk, "sleep": sleep}
         self.fail_every, self.chunk, self.sleep = fail_every, chunk, sleep
 
     def act(self, obs):
@@ -141,7 +145,6 @@ class CrashPolicy(BasePolicy):
 
     def __init__(self, crash_on: list[int] = (1,), mode: str = "exit", once_dir: str | None = None,
                  until_file: str | None = None):
-        self._options = {"crash_on": list(crash_on), "mode": mode, "once_dir": once_dir, "until_file": until_file}
         self.crash_on, self.mode, self.once_dir, self.until_file = set(crash_on), mode, once_dir, until_file
 
     def act(self, obs):
@@ -168,7 +171,6 @@ class BadActionPolicy(BasePolicy):
     cameras = ()
 
     def __init__(self, kind: str = "shape"):
-        self._options = {"kind": kind}
         self.kind = kind
 
     def act(self, obs):
@@ -178,3 +180,93 @@ class BadActionPolicy(BasePolicy):
         a = np.zeros(dim)
         a[0] = np.nan if self.kind == "nan" else np.inf
         return a
+
+
+# ------------------------------------------------------------------------------------------ contract checks
+
+SIMULATOR_MODULES = ("pybullet", "mujoco", "robosuite", "libero", "mani_skill", "sapien", "torch")
+
+
+def check_suite(suite: Suite, split: str | None = None, max_episodes: int = 3) -> list[EpisodeSpec]:
+    """Assert that ``suite`` keeps the Suite contract on ``split`` without building its env; returns a few
+    episodes for ``check_env``. Raises AssertionError naming the broken rule."""
+    assert isinstance(suite, Suite), f"{type(suite).__name__} lacks Suite members"
+    assert isinstance(suite.report, ReportLayout), f"{suite.name}: report must be a ReportLayout"
+    assert all(isinstance(p, str) for p in suite.packages), f"{suite.name}: packages must be names"
+    splits = suite.splits()
+    assert suite.default_split in splits, f"{suite.name}: default split {suite.default_split!r} not in {splits}"
+    split = check_split(suite, split)
+    try:
+        check_split(suite, "no-such-split")
+    except VlaBenchError:
+        pass
+    else:
+        raise AssertionError(f"{suite.name}: an unknown split must raise VlaBenchError")
+    tasks = suite.tasks(split)
+    assert tasks and len(set(tasks)) == len(tasks), f"{suite.name}/{split}: tasks must be unique and non-empty"
+    eps = suite.episodes(split)
+    assert eps, f"{suite.name}/{split}: no episodes"
+    ids = [e.episode_id for e in eps]
+    assert len(set(ids)) == len(ids), f"{suite.name}/{split}: episode ids repeat"
+    assert [e.index for e in eps] == list(range(len(eps))), f"{suite.name}/{split}: index must be 0..n-1 in order"
+    proto = suite.protocol(split)
+    for e in eps:
+        assert e.suite == suite.name and e.split == split, f"{e.episode_id}: suite/split {e.suite}/{e.split}"
+        assert e.task in tasks, f"{e.episode_id}: task {e.task!r} is not one of the split's tasks"
+        assert e.subtasks and e.max_steps > 0, f"{e.episode_id}: needs subtasks and a positive max_steps"
+        for t in e.subtasks:
+            if proto.max_steps:
+                assert proto.max_steps.get(t) == e.max_steps, \
+                    f"{e.episode_id}: max_steps {e.max_steps} differs from the protocol's {proto.max_steps.get(t)}"
+        assert EpisodeSpec.from_dict(e.to_dict()) == e, f"{e.episode_id}: does not round-trip through to_dict"
+        assert json.loads(json.dumps(e.to_dict())) == e.to_dict(), f"{e.episode_id}: not JSON-serialisable"
+    assert isinstance(proto, EvalProtocol) and proto.suite == suite.name and proto.split == split
+    assert proto.control_hz > 0
+    assert proto.fingerprint() == suite.protocol(split).fingerprint(), f"{suite.name}: fingerprint not stable"
+    assert json.loads(json.dumps(proto.to_dict())) == proto.to_dict(), f"{suite.name}: protocol not JSON data"
+    opts = suite.options()
+    assert json.loads(json.dumps(opts)) == opts, f"{suite.name}: options() must be JSON data"
+    assert all(isinstance(d, str) and d for d in proto.deviations), f"{suite.name}: deviations must be strings"
+    return eps[:max_episodes]
+
+
+def check_env(env: EpisodeEnv, episodes: list[EpisodeSpec], steps: int = 3) -> None:
+    """Assert that ``env`` keeps the EpisodeEnv contract: reset/step/summary shapes, a bad action raises
+    ActionError, step after the end is refused. Runs ``steps`` no-op steps of each episode."""
+    assert isinstance(env, EpisodeEnv), f"{type(env).__name__} lacks EpisodeEnv members"
+    spec = env.action_spec
+    noop = np.zeros(spec.dim)
+    if spec.gripper_index is not None:
+        noop[spec.gripper_index] = spec.gripper_open
+    for ep in episodes:
+        obs = env.reset(ep)
+        assert isinstance(obs, Observation), "reset() must return an Observation"
+        _check_obs(obs)
+        for _ in range(steps):
+            res = env.step(noop)
+            assert isinstance(res, StepResult), "step() must return a StepResult"
+            _check_obs(res.obs)
+            assert isinstance(res.success, bool) and 0 <= res.subtasks_completed <= len(ep.subtasks)
+            if res.done:
+                break
+        summary = env.summary()
+        assert set(summary) <= {"subtasks", "metrics"}, f"summary() keys {sorted(summary)}"
+        assert all(isinstance(s, SubtaskResult) for s in summary.get("subtasks", []))
+        json.dumps(summary.get("metrics", {}))
+    env.reset(episodes[0])
+    for bad in (np.zeros(spec.dim + 1), np.full(spec.dim, np.nan)):
+        try:
+            env.step(bad)
+        except ActionError:
+            pass
+        else:
+            raise AssertionError(f"step({bad!r}) must raise ActionError")
+
+
+def _check_obs(obs: Observation) -> None:
+    for name, img in obs.images.items():
+        assert img.dtype == np.uint8 and img.ndim == 3 and img.shape[2] == 3, f"image {name}: {img.dtype} {img.shape}"
+    assert np.asarray(obs.proprio).ndim == 1, "proprio must be a vector"
+    assert isinstance(obs.instruction, str)
+    for k, v in obs.state.items():
+        assert isinstance(v, np.ndarray), f"state[{k!r}] must be an array"

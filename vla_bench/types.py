@@ -5,9 +5,12 @@ Nothing here imports a simulator or a model library.
 from __future__ import annotations
 
 import dataclasses
+import functools
 import hashlib
+import inspect
 import json
 import math
+import re
 from dataclasses import dataclass, field
 from typing import Any, Literal
 
@@ -52,7 +55,10 @@ class ActionSpec:
     def validate(self, action: Any) -> np.ndarray:
         """Return the action(s) as a float64 array of shape (k, dim); raise ActionError naming the problem."""
         try:
-            arr = np.asarray(action, dtype=np.float64)
+            raw = np.asarray(action)
+            if raw.dtype.kind not in "biuf":  # complex would be cut to its real part, strings parsed
+                raise TypeError(f"dtype {raw.dtype} is not a real number type")
+            arr = raw.astype(np.float64)
         except (TypeError, ValueError) as exc:
             raise ActionError(f"policy returned an action that is not numeric ({type(action).__name__}): {exc}")
         if arr.ndim == 1:
@@ -180,27 +186,85 @@ class EpisodeResult:
         return cls(**{k: v for k, v in d.items() if k in known})
 
 
-def _jsonable(obj: Any) -> Any:
-    if dataclasses.is_dataclass(obj):
-        return _jsonable(dataclasses.asdict(obj))
+def to_jsonable(obj: Any) -> Any:
+    """Dataclasses, numpy arrays/scalars, tuples and Paths as plain JSON data (dict keys sorted)."""
+    if dataclasses.is_dataclass(obj) and not isinstance(obj, type):
+        return to_jsonable(dataclasses.asdict(obj))
     if isinstance(obj, dict):
-        return {str(k): _jsonable(v) for k, v in sorted(obj.items())}
+        return {str(k): to_jsonable(v) for k, v in sorted(obj.items(), key=lambda kv: str(kv[0]))}
     if isinstance(obj, (list, tuple)):
-        return [_jsonable(v) for v in obj]
+        return [to_jsonable(v) for v in obj]
     if isinstance(obj, np.ndarray):
         return obj.tolist()
     if isinstance(obj, np.generic):
         return obj.item()
-    return obj
+    if isinstance(obj, (str, int, float, bool)) or obj is None:
+        return obj
+    return str(obj)
+
+
+# Option names that hold credentials: never written to disk or printed.
+SECRET_NAME = re.compile(r"(key|token|password|passwd|secret|credential)", re.IGNORECASE)
+
+
+def redact(options: dict[str, Any]) -> dict[str, Any]:
+    """The options with every secret-looking value replaced by a marker saying whether it was set."""
+    return {k: (("<set>" if v not in (None, "") else None) if SECRET_NAME.search(str(k)) else v)
+            for k, v in options.items()}
+
+
+class Configurable:
+    """Records a constructor's arguments, defaults filled in, as ``self._options``, for every subclass.
+
+    Suites and policies use it so the manifest records what was built without a hand-written dict; the
+    outermost ``__init__`` of a subclass chain wins (a subclass calling ``super().__init__`` keeps its own).
+    """
+
+    _options: dict[str, Any]
+
+    def __init_subclass__(cls, **kwargs: Any) -> None:
+        super().__init_subclass__(**kwargs)
+        init = cls.__dict__.get("__init__")
+        if init is None or getattr(init, "_records_options", False):
+            return
+        sig = inspect.signature(init)
+
+        @functools.wraps(init)
+        def recording_init(self, *args: Any, **kw: Any) -> None:
+            if "_options" not in self.__dict__:
+                try:
+                    bound = sig.bind(self, *args, **kw)
+                except TypeError:
+                    bound = None
+                if bound is not None:
+                    bound.apply_defaults()
+                    opts: dict[str, Any] = {}
+                    for name, value in list(bound.arguments.items())[1:]:
+                        if sig.parameters[name].kind is inspect.Parameter.VAR_KEYWORD:
+                            opts.update(value)
+                        elif sig.parameters[name].kind is not inspect.Parameter.VAR_POSITIONAL:
+                            opts[name] = value
+                    self._options = to_jsonable(opts)
+            init(self, *args, **kw)
+
+        recording_init._records_options = True  # type: ignore[attr-defined]
+        cls.__init__ = recording_init  # type: ignore[method-assign]
+
+    def options(self) -> dict[str, Any]:
+        """The constructor options as built (secrets redacted)."""
+        return redact(dict(getattr(self, "_options", {})))
 
 
 @dataclass(frozen=True)
 class EvalProtocol:
     """A suite's evaluation protocol as frozen data: everything that decides what a number means.
 
-    ``constants`` holds step limits, wait steps, seeds, image settings, success rule names.
-    ``deviations`` lists named options that differ from the official protocol (empty when official);
-    reports print them under every table they affect.
+    The typed fields are what the runner acts on: ``control_hz`` (the control rate, also the video frame
+    rate), ``reset_policy_each_subtask`` (CALVIN resets the policy at every subtask of a chain) and
+    ``max_steps`` (task -> step limit; each EpisodeSpec carries its own). ``constants`` holds everything
+    else for the audit trail (wait steps, seeds, image settings, success rule names). ``deviations`` lists
+    named options that differ from the official protocol (empty when official); ``warnings`` are notes
+    every report must print above its table (e.g. numbers made with stand-in assets are not official).
     """
 
     suite: str
@@ -209,9 +273,17 @@ class EvalProtocol:
     constants: dict[str, Any] = field(default_factory=dict, hash=False)
     deviations: tuple[str, ...] = ()
     asset_checksums: dict[str, str] = field(default_factory=dict, hash=False)
+    control_hz: float = field(default=30.0, kw_only=True)
+    reset_policy_each_subtask: bool = field(default=False, kw_only=True)
+    max_steps: dict[str, int] = field(default_factory=dict, hash=False, kw_only=True)
+    warnings: tuple[str, ...] = field(default=(), kw_only=True)
+
+    def __post_init__(self) -> None:
+        if not (isinstance(self.control_hz, (int, float)) and self.control_hz > 0):
+            raise ValueError(f"EvalProtocol.control_hz must be positive, got {self.control_hz!r}")
 
     def to_dict(self) -> dict[str, Any]:
-        return _jsonable(self)
+        return to_jsonable(self)
 
     def fingerprint(self) -> str:
         text = json.dumps(self.to_dict(), sort_keys=True, separators=(",", ":"))

@@ -7,17 +7,25 @@ from __future__ import annotations
 
 from functools import lru_cache
 from pathlib import Path
-from typing import Any
 
 import yaml
 
-from vla_bench.suite import EnvConfig, check_split
+from vla_bench.suite import Column, EnvConfig, ReportLayout, Table, check_split
 from vla_bench.suites.calvin import assets, sequences
-from vla_bench.types import EpisodeSpec, EvalProtocol, VlaBenchError
+from vla_bench.suites.calvin import protocol as P
+from vla_bench.types import Configurable, EpisodeSpec, EvalProtocol, VlaBenchError
 
-SPLITS = {"ABC_D": "A,B,C", "ABCD_D": "A,B,C,D", "D_D": "D"}  # split -> training environments
-PROTOCOL_VERSION = "calvin-eval-1 (calvin@fa03f01, calvin_env@797142c semantics)"
-RENDERERS = ("tiny", "egl")
+CALVIN_REPORT = ReportLayout(
+    tables=(
+        Table("calvin", "CALVIN: tasks completed in a row", split_column="Task", reference=True, columns=(
+            *(Column(str(i), f"chain:{i}", pct=False, reference=f"task{i}") for i in range(1, P.CHAIN_LENGTH + 1)),
+            Column("Avg. Len.", "avg_len", reference="avg_len"),
+            Column("N", "n"),
+        )),
+        Table("calvin_per_subtask", "CALVIN: success per subtask", kind="per_subtask", split_column="Task"),
+    ),
+    split_titles=P.SPLIT_TITLES, reference_csv="calvin.csv", reference_split="split", chain_length=P.CHAIN_LENGTH,
+)
 
 
 @lru_cache(maxsize=2)
@@ -27,29 +35,34 @@ def validation_instructions(root: str) -> dict[str, str]:
     return {task: strings[0] for task, strings in data.items()}
 
 
-class CalvinSuite:
+class CalvinSuite(Configurable):
+    """CALVIN under its official protocol. Options (any non-default one is a listed deviation):
+    ``num_sequences`` (official 1000), ``scene`` (official D), ``action_mode`` (official relative),
+    ``renderer`` ("tiny" or "egl"), ``fresh_physics`` (official True: a fresh PyBullet world per episode, so
+    no episode depends on what its worker ran before)."""
+
     name = "calvin"
-    default_split = "ABC_D"
+    default_split = P.DEFAULT_SPLIT
+    report = CALVIN_REPORT
+    packages = P.PACKAGES
 
     def __init__(self, num_sequences: int = sequences.NUM_SEQUENCES, scene: str = "D",
-                 action_mode: str = "relative", renderer: str = "tiny"):
+                 action_mode: str = "relative", renderer: str = "tiny", fresh_physics: bool = True):
         if isinstance(num_sequences, bool) or not isinstance(num_sequences, int) or not 1 <= num_sequences <= 10000:
             raise VlaBenchError(f"CALVIN num_sequences must be an integer in 1..10000, got {num_sequences!r}")
         if scene not in ("A", "B", "C", "D"):
             raise VlaBenchError(f"unknown CALVIN scene {scene!r}; choose one of A, B, C, D (official: D)")
         if action_mode not in ("relative", "absolute"):
             raise VlaBenchError(f"unknown CALVIN action_mode {action_mode!r}; choose relative or absolute")
-        if renderer not in RENDERERS:
-            raise VlaBenchError(f"unknown CALVIN renderer {renderer!r}; choose one of {', '.join(RENDERERS)}")
+        if renderer not in P.RENDERERS:
+            raise VlaBenchError(f"unknown CALVIN renderer {renderer!r}; choose one of {', '.join(P.RENDERERS)}")
+        if not isinstance(fresh_physics, bool):
+            raise VlaBenchError(f"CALVIN fresh_physics must be true or false, got {fresh_physics!r}")
         self.num_sequences, self.scene = num_sequences, scene
-        self.action_mode, self.renderer = action_mode, renderer
-
-    def options(self) -> dict[str, Any]:
-        return {"num_sequences": self.num_sequences, "scene": self.scene, "action_mode": self.action_mode,
-                "renderer": self.renderer}
+        self.action_mode, self.renderer, self.fresh_physics = action_mode, renderer, fresh_physics
 
     def splits(self) -> list[str]:
-        return list(SPLITS)
+        return list(P.SPLITS)
 
     def tasks(self, split: str | None = None) -> list[str]:
         check_split(self, split)
@@ -67,42 +80,21 @@ class CalvinSuite:
                 instructions=tuple(instr[t] for t in chain),
                 init_state={"condition": dict(cond), "robot_obs": robot_obs.tolist(),
                             "scene_obs": scene_obs.tolist()},
-                max_steps=360,
+                max_steps=P.EP_LEN,
             ))
         return out
 
     def deviations(self) -> tuple[str, ...]:
-        dev = []
-        if self.num_sequences != sequences.NUM_SEQUENCES:
-            dev.append(f"num_sequences={self.num_sequences} (official 1000)")
-        if self.scene != "D":
-            dev.append(f"eval_scene={self.scene} (official D)")
-        if self.action_mode != "relative":
-            dev.append(f"action_mode={self.action_mode} (official relative)")
-        if self.renderer == "tiny":
-            dev.append("renderer=tiny: TinyRenderer images (official datasets/evaluation render with EGL; "
-                       "not pixel-identical; physics unaffected)")
-        return tuple(dev)
+        return P.deviations(self.num_sequences, self.scene, self.action_mode, self.renderer, self.fresh_physics)
 
     def protocol(self, split: str | None = None) -> EvalProtocol:
         split = check_split(self, split)
-        constants = {
-            "ep_len": 360, "chain_length": 5, "num_sequences": self.num_sequences,
-            "eval_scene": self.scene, "train_scenes": SPLITS[split],
-            "cameras": {"rgb_static": [200, 200], "rgb_gripper": [84, 84]},
-            "control_hz": 30, "physics_hz": 240, "substeps": 8,
-            "action_mode": self.action_mode, "action_scale": {"pos_m": 0.02, "orn_rad": 0.05},
-            "gripper_binarisation": "+1 if a[6] > 0 else -1",
-            "reset_policy_each_subtask": True, "reset_between_subtasks": False,
-            "renderer": self.renderer, "robot": "panda_longer_finger",
-            "sequence_generator": sequences.VERSION,
-            "sequences_sha256": sequences.SEQUENCES_SHA256 if self.num_sequences == 1000 else None,
-            "button_reset_semantics": "calvin_env 797142c (button logical state := LED state)",
-        }
-        return EvalProtocol(suite=self.name, split=split, version=PROTOCOL_VERSION, constants=constants,
-                            deviations=self.deviations(), asset_checksums=assets.checksums())
+        sha = sequences.SEQUENCES_SHA256 if self.num_sequences == sequences.NUM_SEQUENCES else None
+        return P.make_protocol(split, self.options(), list(sequences.TASK_ORDER), sequences.VERSION, sha,
+                               assets.checksums())
 
     def make_env(self, config: EnvConfig = EnvConfig()):
         from vla_bench.suites.calvin.env import CalvinEpisodeEnv  # imports PyBullet
 
-        return CalvinEpisodeEnv(config, scene=self.scene, action_mode=self.action_mode, renderer=self.renderer)
+        return CalvinEpisodeEnv(config, scene=self.scene, action_mode=self.action_mode, renderer=self.renderer,
+                                fresh_physics=self.fresh_physics)

@@ -1,12 +1,10 @@
 """The ManiSkill asset pack (robot + Bridge real2sim scenes) and stand-in detection. No simulator import."""
 from __future__ import annotations
 
-import hashlib
 import os
-from functools import lru_cache
 from pathlib import Path
 
-from vla_bench.assets import AssetPack, register_pack, resolve
+from vla_bench.assets import AssetPack, register_pack, resolve, sha256_file
 from vla_bench.types import VlaBenchError
 
 BRIDGE = "data/tasks/bridge_v2_real2sim_dataset"
@@ -49,18 +47,8 @@ _STANDIN_SHA256 = {
 _STAGE_MIN_BYTES = 64 * 1024
 
 
-@lru_cache(maxsize=64)
-def _sha256(path: str, mtime_ns: int, size: int) -> str:
-    h = hashlib.sha256()
-    with open(path, "rb") as f:
-        for block in iter(lambda: f.read(1 << 20), b""):
-            h.update(block)
-    return h.hexdigest()
-
-
 def sha256(path: Path) -> str:
-    st = path.stat()
-    return _sha256(str(path), st.st_mtime_ns, st.st_size)
+    return sha256_file(path)
 
 
 def maniskill_dir() -> Path:

@@ -17,22 +17,10 @@ import numpy as np
 
 from vla_bench.suite import EnvConfig
 from vla_bench.suites.simpler.assets import use_asset_dir
+from vla_bench.suites.simpler.protocol import ACTION_SPEC
 from vla_bench.suites.simpler.tasks import CAMERA, CONTROL_MODE, TASKS, BridgeTask
-from vla_bench.types import ActionSpec, EpisodeSpec, Observation, StepResult, SubtaskResult, VlaBenchError
+from vla_bench.types import ActionError, EpisodeSpec, Observation, StepResult, SubtaskResult, VlaBenchError
 
-ACTION_SPEC = ActionSpec(
-    dim=7,
-    # ManiSkill's Box: the +-1 position bound is a placeholder (not clipped); policies emit a few cm per step.
-    low=(-1.0, -1.0, -1.0, -np.pi / 2, -np.pi / 2, -np.pi / 2, -1.0),
-    high=(1.0, 1.0, 1.0, np.pi / 2, np.pi / 2, np.pi / 2, 1.0),
-    mode="relative",
-    names=("dx", "dy", "dz", "droll", "dpitch", "dyaw", "gripper"),
-    gripper_index=6,
-    gripper_convention="+1 open, -1 close (clipped to [-1, 1], linear to a finger target of 0.014..0.038 m)",
-    binary_gripper=False,
-    frame="robot base frame, metres/radians; added to the controller's target EE pose; rotation read as XYZ Euler "
-          "angles and left-multiplied (base-aligned) onto the target orientation",
-)
 FINGER_CLOSED, FINGER_OPEN = 0.015, 0.037
 _PHYSICS_OBS_MODES = ["rgb+segmentation", "state_dict", "state", "none"]
 
@@ -144,7 +132,7 @@ class SimplerEpisodeEnv:
             raise VlaBenchError("simpler: step() called before reset() or after the episode ended")
         a = np.asarray(action, dtype=np.float32).reshape(-1)
         if a.shape != (7,):
-            raise VlaBenchError(f"simpler: one action has 7 values, got shape {np.shape(action)}")
+            raise ActionError(f"simpler: one action has 7 values, got shape {np.shape(action)}")
         obs, _, _, _, info = self._env.step(a[None])
         self._steps += 1
         flags = self._info = self._flags(info)

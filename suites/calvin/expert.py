@@ -48,7 +48,6 @@ class CalvinExpertPolicy(BasePolicy):
     def __init__(self, speed: float = 1.0, retries: int = 3):
         if not 0 < speed <= 1:
             raise VlaBenchError(f"calvin-expert: speed must be in (0, 1], got {speed!r}")
-        self._options = {"speed": speed, "retries": retries}
         self.speed, self.retries = float(speed), int(retries)
         self._plan, self._key = None, None
         self.pitch = 0.0  # tilt of the fingers toward +y (negative pitch at yaw ~pi/2): switch, cabinet

@@ -1,0 +1,174 @@
+"""The episode loop: one rollout of a policy in a suite's env, with observers (e.g. the video writer).
+
+A ``Worker`` is one process's suite, env and policy; the backends (``backends.py``) decide where workers
+run. ``run_episode`` never raises for policy or simulator errors: they become ``EpisodeResult.error``.
+"""
+from __future__ import annotations
+
+import time
+import traceback
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Protocol
+
+import numpy as np
+
+from vla_bench import registry
+from vla_bench.suite import EnvConfig
+from vla_bench.types import ActionError, EpisodeResult, EpisodeSpec, Observation, StepResult
+
+
+@dataclass(frozen=True)
+class Job:
+    """Everything a worker needs to rebuild the suite, env and policy on its own (picklable).
+
+    ``video_fps`` and ``reset_policy_each_subtask`` come from the protocol's typed fields."""
+
+    suite: str
+    suite_options: dict[str, Any]
+    policy: str
+    policy_options: dict[str, Any]
+    reset_policy_each_subtask: bool = False
+    video_dir: str | None = None
+    video_fps: float = 30.0
+    image_size: int | None = None
+    max_attempts: int = 2
+    episode_timeout: float | None = None
+
+
+class EpisodeObserver(Protocol):
+    """Sees every observation of an episode and its result (video, logging, recording)."""
+
+    def start(self, spec: EpisodeSpec, obs: Observation) -> None: ...
+
+    def step(self, obs: Observation, res: StepResult) -> None: ...
+
+    def end(self, result: EpisodeResult) -> None: ...
+
+
+class VideoObserver:
+    """Writes one mp4 per episode (cameras side by side) at the protocol's control rate."""
+
+    def __init__(self, folder: str | Path, fps: float):
+        self.folder, self.fps = Path(folder), float(fps)
+        self.frames: list[np.ndarray] = []
+        self.name = ""
+
+    def start(self, spec: EpisodeSpec, obs: Observation) -> None:
+        self.frames, self.name = [], spec.episode_id
+        self._grab(obs)
+
+    def step(self, obs: Observation, res: StepResult) -> None:
+        self._grab(obs)
+
+    def end(self, result: EpisodeResult) -> None:
+        if self.frames:
+            result.video = write_video(self.frames, self.folder, self.name, self.fps)
+        self.frames = []
+
+    def _grab(self, obs: Observation) -> None:
+        if obs.images:
+            imgs = [np.asarray(v) for v in obs.images.values()]
+            h = max(i.shape[0] for i in imgs)
+            padded = [np.pad(i, ((0, h - i.shape[0]), (0, 0), (0, 0))) for i in imgs]
+            self.frames.append(np.concatenate(padded, axis=1))
+
+
+def write_video(frames, folder: Path, name: str, fps: float) -> str | None:
+    import imageio.v2 as imageio
+
+    folder.mkdir(parents=True, exist_ok=True)
+    path = folder / f"{name.replace('/', '_')}.mp4"
+    try:
+        frames = [np.pad(f, ((0, f.shape[0] % 2), (0, f.shape[1] % 2), (0, 0))) for f in frames]
+        imageio.mimsave(path, frames, fps=fps, macro_block_size=1)
+    except Exception as exc:  # a broken video writer must not fail the episode
+        print(f"warning: could not write video {path}: {exc}")
+        return None
+    return str(path)
+
+
+def run_episode(env, policy, spec: EpisodeSpec, job: Job, attempt: int = 1,
+                observers: tuple[EpisodeObserver, ...] = ()) -> EpisodeResult:
+    """Roll out one episode; never raises for policy/simulator errors (they become ``result.error``)."""
+    t0 = time.perf_counter()
+    steps, res = 0, None
+    action_spec = env.action_spec
+    try:
+        obs = env.reset(spec)
+        policy.reset(spec, action_spec)
+        for o in observers:
+            o.start(spec, obs)
+        while True:
+            obs.step = steps
+            chunk = action_spec.validate(policy.act(obs))
+            for a in chunk:
+                res = env.step(a)
+                steps += 1
+                obs = res.obs
+                for o in observers:
+                    o.step(obs, res)
+                if res.done or res.subtask_changed:
+                    break  # a chunk's remainder is dropped when the subtask changes
+            if res.done:
+                break
+            if res.subtask_changed and job.reset_policy_each_subtask:
+                policy.reset(spec, action_spec)
+        summary = env.summary()
+        result = EpisodeResult(
+            episode_id=spec.episode_id, index=spec.index, task=spec.task, success=bool(res.success),
+            subtasks_completed=int(res.subtasks_completed), steps=steps, attempt=attempt,
+            subtasks=list(summary.get("subtasks", [])), metrics=dict(summary.get("metrics", {})),
+        )
+    except Exception as exc:  # the episode fails with its reason; the run goes on
+        where = "action" if isinstance(exc, ActionError) else "episode"
+        tb = traceback.extract_tb(exc.__traceback__)
+        loc = f" (at {Path(tb[-1].filename).name}:{tb[-1].lineno})" if tb else ""
+        result = EpisodeResult(
+            episode_id=spec.episode_id, index=spec.index, task=spec.task, success=False,
+            subtasks_completed=int(res.subtasks_completed) if res is not None else 0, steps=steps,
+            attempt=attempt, error=f"{type(exc).__name__}: {exc}{loc}",
+            metrics={"error_kind": where},
+        )
+    result.wall_time = time.perf_counter() - t0
+    for o in observers:
+        o.end(result)
+    return result
+
+
+def retryable(result: EpisodeResult, max_attempts: int) -> bool:
+    return (result.error is not None and result.metrics.get("error_kind") != "action"
+            and result.attempt < max_attempts)
+
+
+class Worker:
+    """One process's suite, env and policy. Policy first: it decides cameras and privileged access."""
+
+    def __init__(self, job: Job):
+        self.job = job
+        self.suite = registry.make_suite(job.suite, **job.suite_options)
+        self.policy = registry.make_policy(job.policy, **job.policy_options)
+        cameras = self.policy.cameras
+        if job.video_dir and cameras == ():
+            cameras = None  # a video needs pixels even when the policy does not
+        self.env_config = EnvConfig(cameras=cameras, image_size=job.image_size or self.policy.image_size,
+                                    privileged=bool(self.policy.privileged))
+        self.env = self.suite.make_env(self.env_config)
+        self.observers: tuple[EpisodeObserver, ...] = (
+            (VideoObserver(job.video_dir, job.video_fps),) if job.video_dir else ())
+
+    def policy_config(self) -> dict[str, Any]:
+        """The policy as built (what the manifest records), including env-facing overrides."""
+        return {"name": self.job.policy, "class": type(self.policy).__name__, "options": self.policy.config(),
+                "cameras": None if self.policy.cameras is None else list(self.policy.cameras),
+                "image_size": self.env_config.image_size, "privileged": self.env_config.privileged}
+
+    def run(self, spec: EpisodeSpec, attempt: int) -> EpisodeResult:
+        return run_episode(self.env, self.policy, spec, self.job, attempt, self.observers)
+
+    def close(self) -> None:
+        for obj in (self.env, self.policy):
+            try:
+                obj.close()
+            except Exception:
+                pass
