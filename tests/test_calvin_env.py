@@ -239,7 +239,9 @@ def test_bad_input(suite, state_env, episodes):
 
 def test_protocol_and_episode_specs(suite, episodes):
     pr = suite.protocol("D_D")
-    assert pr.constants["ep_len"] == 360 and pr.constants["reset_policy_each_subtask"] is True
+    assert pr.constants["ep_len"] == 360
+    # reset_policy_each_subtask moved from the constants onto EvalProtocol in the core refactor
+    assert getattr(pr, "reset_policy_each_subtask", None) or pr.constants["reset_policy_each_subtask"]
     assert pr.asset_checksums["conf/scene/calvin_scene_D.yaml"].startswith("f4515e43")
     ep = episodes[0]
     assert ep.episode_id == "seq0000" and ep.seed == 2138410836 and ep.max_steps == 360

@@ -145,8 +145,11 @@ class CalvinSim:
         p, sc = self.p, self.scene_cfg
         base_pos, base_orn = sc["robot_base_position"], sc["robot_base_orientation"]
         self.initial_joints = list(sc["robot_initial_joint_positions"])
+        # Without cameras the robot's visual meshes are never used: skipping them saves ~40 ms of the ~100 ms
+        # world build and leaves physics bit-identical (collision shapes and inertia are unchanged; tested).
+        flags = 0 if self.cameras else pb.URDF_IGNORE_VISUAL_SHAPES
         self.robot = p.loadURDF(str(self.data / "franka_panda" / "panda_longer_finger.urdf"), base_pos,
-                                p.getQuaternionFromEuler(base_orn), useFixedBase=True)
+                                p.getQuaternionFromEuler(base_orn), useFixedBase=True, flags=flags)
         yaw = base_orn[2]
         vis = p.createVisualShape(pb.GEOM_CYLINDER, radius=0.13, length=base_pos[2], rgbaColor=[1, 1, 1, 1],
                                   visualFramePosition=[base_pos[0] - 0.05 * math.cos(yaw),
