@@ -30,7 +30,6 @@ class RandomPolicy(BasePolicy):
     def __init__(self, seed: int = 0, chunk: int = 1, scale: float = 1.0):
         if chunk < 1:
             raise VlaBenchError(f"random policy: chunk must be >= 1, got {chunk}")
-        self._options = {"seed": seed, "chunk": chunk, "scale": scale}
         self.seed, self.chunk, self.scale = seed, chunk, scale
 
     def reset(self, episode: EpisodeSpec, action_spec: ActionSpec) -> None:
@@ -52,9 +51,6 @@ class ZeroPolicy(BasePolicy):
 
     name = "zero"
     cameras = ()
-
-    def __init__(self):
-        self._options = {}
 
     def act(self, obs: Observation) -> np.ndarray:
         return _noop(self.action_spec)
@@ -78,7 +74,7 @@ class ReplayPolicy(BasePolicy):
                 self.table = {k: z[k] for k in z.files}
         else:
             raise VlaBenchError(f"replay policy: {path!r} must be .npy or .npz")
-        self._options = {"path": str(p.resolve()), "chunk": chunk}
+        self._options["path"] = str(p.resolve())  # the file as found, wherever the run started
         self.chunk = chunk
 
     def reset(self, episode: EpisodeSpec, action_spec: ActionSpec) -> None:

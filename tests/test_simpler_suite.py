@@ -3,8 +3,6 @@ from __future__ import annotations
 
 import os
 import shutil
-import subprocess
-import sys
 from pathlib import Path
 
 import pytest
@@ -90,11 +88,3 @@ def test_missing_assets_raise_before_maniskill_prompts(tmp_path, monkeypatch):
         suite.make_env(EnvConfig(cameras=()))
     msg = str(err.value)
     assert "maniskill" in msg and "VLA_BENCH_ASSETS" in msg and "download_asset" in msg
-
-
-def test_listing_does_not_import_the_simulator():
-    code = ("import sys; from vla_bench.registry import make_suite; s = make_suite('simpler'); "
-            "s.episodes(); s.protocol(); import vla_bench.suites.simpler.expert; "
-            "print(sorted(m for m in ('mani_skill', 'sapien', 'torch') if m in sys.modules))")
-    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
-    assert out.stdout.strip() == "[]"

@@ -59,11 +59,7 @@ class RemotePolicy(BasePolicy):
         self.resize_with_pad, self.trim_action_dim = bool(resize_with_pad), bool(trim_action_dim)
         self.timeout, self.connect_timeout = float(timeout), float(connect_timeout)
         self.reconnect_timeout = float(reconnect_timeout)
-        self._options = {"url": url, "api_key": "***" if self.api_key else None,
-                         "actions_per_call": actions_per_call, "image_size": image_size,
-                         "resize_with_pad": resize_with_pad, "obs_map": obs_map, "timeout": timeout,
-                         "connect_timeout": connect_timeout, "reconnect_timeout": reconnect_timeout,
-                         "cameras": cameras, "trim_action_dim": trim_action_dim}
+        self._options["api_key"] = self.api_key  # also set from $VLA_BENCH_API_KEY; redacted in config()
         self._ws = None
         self._packer = P.Packer()
         self.server_metadata: dict[str, Any] = {}
@@ -84,7 +80,7 @@ class RemotePolicy(BasePolicy):
         return vb if isinstance(vb, dict) else {}
 
     def config(self) -> dict[str, Any]:
-        cfg = dict(self._options)
+        cfg = self.options()
         cfg["server_metadata"] = P.plain({k: v for k, v in self.server_metadata.items()
                                           if not isinstance(v, (bytes, np.ndarray))})
         return cfg

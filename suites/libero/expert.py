@@ -67,7 +67,6 @@ class LiberoExpertPolicy(BasePolicy):
     def __init__(self, gain: float = 2.0, on_unsupported: str = "error", preclose: bool = False):
         if on_unsupported not in ("error", "hold"):
             raise VlaBenchError(f"libero-expert: on_unsupported must be 'error' or 'hold', got {on_unsupported!r}")
-        self._options = {"gain": gain, "on_unsupported": on_unsupported, "preclose": preclose}
         self.preclose = bool(preclose)
         self.gain = float(gain)
         self.on_unsupported = on_unsupported

@@ -131,8 +131,9 @@ class SimplerEpisodeEnv:
         if self._episode is None or self._done:
             raise VlaBenchError("simpler: step() called before reset() or after the episode ended")
         a = np.asarray(action, dtype=np.float32).reshape(-1)
-        if a.shape != (7,):
-            raise ActionError(f"simpler: one action has 7 values, got shape {np.shape(action)}")
+        if a.shape != (7,) or not np.isfinite(a).all():
+            raise ActionError(f"simpler: one action is 7 finite numbers, got shape {np.shape(action)}"
+                              + ("" if a.shape != (7,) else " with NaN/inf"))
         obs, _, _, _, info = self._env.step(a[None])
         self._steps += 1
         flags = self._info = self._flags(info)

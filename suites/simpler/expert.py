@@ -54,7 +54,6 @@ class SimplerExpertPolicy(BasePolicy):
 
     def __init__(self, max_step: float = 0.03, max_yaw_step: float = 0.3, tolerance: float = 0.012):
         self.max_step, self.max_yaw_step, self.tolerance = max_step, max_yaw_step, tolerance
-        self._options = {"max_step": max_step, "max_yaw_step": max_yaw_step, "tolerance": tolerance}
 
     def reset(self, episode: EpisodeSpec, action_spec: ActionSpec) -> None:
         super().reset(episode, action_spec)
