@@ -99,3 +99,36 @@ def test_normalizer_presets_round_trip(tmp_path):
     assert np.allclose(fit.q01, -1.96, atol=0.02) and np.allclose(fit.q99, 1.96, atol=0.02)
     with pytest.raises(VlaBenchError):
         n.normalize(np.zeros((1, 6)))
+
+
+def _chunk_from_coefficients(q, scale):
+    from scipy.fft import idct
+
+    return idct(np.asarray(q, dtype=np.float64) / scale, axis=0, norm="ortho")
+
+
+def test_fit_keeps_spaces_so_space_dot_chunks_survive_save(tmp_path):
+    """Coefficients min_token+32, min_token+46 make the characters ' .' in the chunk string; the official fit
+    turns clean-up off, so decode (before and after save/load) must give them back."""
+    scale, lo, rng = 10, -60, np.random.default_rng(0)
+    train = []
+    for _ in range(300):
+        q = rng.integers(lo + 1, lo + 120, (4, 3))
+        q[0, 0] = lo                                                     # every chunk fixes min_token = lo
+        train.append(_chunk_from_coefficients(q, scale))
+    q = rng.integers(lo + 60, lo + 120, (4, 3))
+    q[0, 0], q[1, 0], q[1, 1] = lo, lo + 32, lo + 46                     # flat order: index 3, 4 -> " ."
+    chunk = _chunk_from_coefficients(q, scale)
+    train += [chunk] * 3
+    tok = FastTokenizer.fit(train, scale=scale, vocab_size=256)
+    assert tok.params.min_token == lo and " ." in tok.chunk_string(chunk)
+    assert not tok.clean_up_spaces
+    assert np.allclose(tok.decode(tok.encode(chunk)), chunk) and tok.last_decode_ok
+    tok.save(tmp_path / "fast")
+    again = FastTokenizer.load(tmp_path / "fast")
+    assert not again.clean_up_spaces
+    ids = again.encode(chunk)
+    assert ids == tok.encode(chunk)
+    assert np.allclose(again.decode(ids), chunk) and again.last_decode_ok
+    again.clean_up_spaces = True                                         # what the old fit did: " ." -> "."
+    assert not np.allclose(again.decode(ids), chunk)

@@ -96,8 +96,13 @@ def test_released_layout_checkpoint_through_the_policy(tmp_path):
     from vla_bench.adapters.udvla.layout import TokenLayout
     from vla_bench.adapters.udvla.vq import Emu3ImageTokenizer
 
+    from vla_bench.adapters.udvla.text import byte_ranks, write_emu3_tokenizer
+
     lay = TokenLayout(base=2304, codebook=32, fast_vocab=2048)          # CALVIN grids, small vocab
     write_released(tmp_path / "ck", Backbone(build_lm(tiny_config(lay), seed=0), lay), shards=2)
+    ranks = byte_ranks()
+    ranks.update({m: 256 + i for i, m in enumerate([b"op", b"en", b"open", b" the", b"dr", b"drawer"])})
+    write_emu3_tokenizer(tmp_path / "ck", ranks, lay.codebook)         # emu3.tiktoken in the checkpoint folder
     Emu3ImageTokenizer.tiny(codebook_size=32).vq.save_pretrained(tmp_path / "vq")
     try:
         p = make_policy("udvla", checkpoint=str(tmp_path / "ck"), fast_tokenizer="fast-plus",
@@ -108,10 +113,24 @@ def test_released_layout_checkpoint_through_the_policy(tmp_path):
         raise
     r = p.config()["resolved"]
     assert (p.kind, r["variant"], r["mask"], r["kv_cache"]) == ("released", "released", "released", False)
-    assert p.layout.gen_len == 817
+    assert p.layout.gen_len == 817 and r["tokenizer"].startswith("emu3-tiktoken")
+    assert p.layout.header_ids() == [9, 15, 16, 17, 20]                  # CALVIN's released set '1*025'
     p.reset(_episode(), CALVIN_SPEC)
+    prefix = p.encode_observation(_obs(np.random.default_rng(4), "open the drawer")).tolist()
+    text = p.text_tokenizer.encode("open the drawer")
+    assert text[:2] == [ranks[b"open"], ranks[b" the"]] and len(text) < len("open the drawer")
+    assert prefix[:1 + len(text)] == [lay.BOS, *text] and len(prefix) == 1 + len(text) + 747
     chunk = CALVIN_SPEC.validate(p.act(_obs(np.random.default_rng(4))))
     assert chunk.shape == (10, 7) and p.last_info["forwards"] == 3
     assert p.future_images()["rgb_static"].shape == (200, 200, 3)
     with pytest.raises(VlaBenchError, match="fast_tokenizer"):
         make_policy("udvla", checkpoint=str(tmp_path / "ck"))
+    # released per-suite defaults (steps 72, ID 64+28) when no option fixes them; ID and bytes on request
+    d = make_policy("udvla", checkpoint=str(tmp_path / "ck"), fast_tokenizer="fast-plus", vq=str(tmp_path / "vq"),
+                    tokenizer="bytes", decoder="id")
+    rd = d.config()["resolved"]
+    assert (rd["steps"], rd["id_steps"], rd["chunk"], rd["tokenizer"]) == (72, [64, 28], 10, "bytes")
+    for f in ("emu3.tiktoken", "emu3_vision_tokens.txt"):
+        (tmp_path / "ck" / f).unlink()
+    with pytest.raises(VlaBenchError, match="tiktoken"):
+        make_policy("udvla", checkpoint=str(tmp_path / "ck"), fast_tokenizer="fast-plus", vq=str(tmp_path / "vq"))

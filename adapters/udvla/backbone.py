@@ -104,13 +104,17 @@ class Backbone:
         return next(self.lm.parameters()).dtype
 
     def hidden(self, ids: torch.Tensor, allowed: torch.Tensor | None = None, cache=None, start: int | None = None,
-               bias: torch.Tensor | None = None) -> torch.Tensor:
+               bias: torch.Tensor | None = None, positions: torch.Tensor | None = None) -> torch.Tensor:
         """Final hidden states [B, L, H] for ``ids`` [B, L] placed after the cache (positions continue
-        from the cache length unless ``start`` says otherwise). The cache, if given, grows by L.
-        The mask is ``allowed`` (bool [B, L, K]) or an already built ``bias`` (``additive`` of it)."""
-        past = cache_length(cache)
-        start = past if start is None else start
-        pos = torch.arange(start, start + ids.shape[1], device=ids.device)[None].expand(ids.shape[0], -1)
+        from the cache length unless ``start`` says otherwise, or are given per sample as ``positions`` [B, L]).
+        The cache, if given, grows by L. The mask is ``allowed`` (bool [B, L, K]) or an already built ``bias``
+        (``additive`` of it)."""
+        if positions is not None:
+            pos = positions.to(ids.device)
+        else:
+            past = cache_length(cache)
+            start = past if start is None else start
+            pos = torch.arange(start, start + ids.shape[1], device=ids.device)[None].expand(ids.shape[0], -1)
         if bias is None:
             if allowed is None:
                 raise ValueError("Backbone.hidden needs an attention mask: allowed or bias")

@@ -131,3 +131,105 @@ class PrefixContext:
         """(logits over the allowed ids of ``kind``, the ids) for hidden rows [n, H]."""
         ids = self.image_ids if kind == IMAGE else self.action_ids
         return self.bb.project(hidden, ids), ids
+
+
+class BatchContext:
+    """B prefixes (any lengths, one layout) decoded together: what ``PrefixContext`` does for one sample, with
+    one batched forward per step. Prefixes are left-padded to the longest one; padded key columns are blocked,
+    every sample's positions start at 0 and its mask is built from its own ids (rule, EOA block, levels), so
+    each row computes what a batch-of-one call computes. ``use_cache`` prefills the padded prefixes once."""
+
+    def __init__(self, backbone: Backbone, prefixes, rule: str, use_cache: bool = True,
+                 extra_action_id: bool = False) -> None:
+        self.bb, self.layout, self.rule, self.use_cache = backbone, backbone.layout, rule, use_cache
+        self.device = backbone.device
+        self.prefixes = [torch.as_tensor(p).to(self.device).long() for p in prefixes]
+        if not self.prefixes:
+            raise ValueError("BatchContext needs at least one prefix")
+        self.B = len(self.prefixes)
+        self.lens = [len(p) for p in self.prefixes]
+        self.Pmax = max(self.lens)
+        self.pad = [self.Pmax - n for n in self.lens]
+        self.image_ids, self.action_ids = (s.to(self.device) for s in id_sets(self.layout, extra_action_id))
+        lay = self.layout
+        self._structural = torch.tensor([lay.BOI, lay.EOI, lay.BOA, lay.EOA, lay.PAD], device=self.device)
+        self._mask_memo: dict[int, tuple] = {}
+        self._bias_memo = None
+        self.forwards = 0
+        self.cache, self.last_hidden = None, None
+        if use_cache:
+            self.cache = new_cache(backbone.lm)
+            ids = torch.stack([self._left_pad(p, self.Pmax) for p in self.prefixes])
+            pos = self._positions(self.Pmax, 0)
+            bias = self._stack_bias([self._sample_allowed(b, self.prefixes[b], 0)[1] for b in range(self.B)],
+                                    q_len=self.Pmax, past=0)
+            h = self.bb.hidden(ids, bias=bias, cache=self.cache, positions=pos)
+            self.last_hidden = h[:, -1:]
+
+    # ---- helpers
+    def _left_pad(self, ids: torch.Tensor, n: int) -> torch.Tensor:
+        return torch.cat([torch.full((n - len(ids),), self.layout.PAD, device=self.device, dtype=torch.long), ids])
+
+    def _positions(self, length: int, offset: int) -> torch.Tensor:
+        """[B, length] position ids: sample b's real tokens from 0 (padding clamped to 0)."""
+        idx = torch.arange(length, device=self.device)[None] + offset
+        return (idx - torch.tensor(self.pad, device=self.device)[:, None]).clamp(min=0)
+
+    def _sample_allowed(self, b: int, full: torch.Tensor, start: int) -> tuple:
+        """(key, bool [L, start+L]) for ``full[start:]`` of sample b (unpadded), memoised per sample on the
+        positions of the structural ids, which are all a rule looks at."""
+        seg = full[start:]
+        hit = torch.isin(seg, self._structural).nonzero()[:, 0]
+        key = (start, len(seg), hit.tolist(), seg[hit].tolist())
+        memo = self._mask_memo.get(b)
+        if memo is None or memo[0] != key:
+            levels = token_levels(full, self.layout)[start:][None] if self.rule == "token_level" else None
+            allowed = build_allowed(self.rule, seg[None], self.layout, past_len=start, levels=levels)[0]
+            self._mask_memo[b] = memo = (key, allowed)
+        return memo
+
+    def _stack_bias(self, allowed: list[torch.Tensor], q_len: int, past: int) -> torch.Tensor:
+        """Per-sample allowed -> additive bias in the left-padded frame. ``past`` (= Pmax): window rows [L, P_b+L]
+        after the cached prefix -> [B, 1, L, Pmax+L]; ``past=0``: a whole padded sequence of ``q_len`` (prefix,
+        or prefix + window), sample rows [n_b, n_b] -> [B, 1, q_len, q_len]. Padded query rows see only
+        themselves (their outputs are never used)."""
+        K = self.Pmax + q_len if past else q_len
+        full = torch.zeros(self.B, q_len, K, dtype=torch.bool, device=self.device)
+        for b, a in enumerate(allowed):
+            p = self.pad[b]
+            if past:  # q_len window rows after the padded prefix: key columns [p:] are the sample's
+                full[b, :, p:] = a
+            else:     # the padded prefix itself: rows and columns [p:]
+                full[b, p:, p:] = a
+                idx = torch.arange(p, device=self.device)
+                full[b, idx, idx] = True
+        return additive(full, self.bb.dtype)
+
+    # ---- the PrefixContext calls decoders use
+    def predict(self, windows: torch.Tensor) -> torch.Tensor:
+        """Hidden states [B, L, H] that predict each window position (shift: position j from j-1)."""
+        windows = windows.to(self.device).long()
+        L = windows.shape[1]
+        self.forwards += 1
+        fulls = [torch.cat([p, w]) for p, w in zip(self.prefixes, windows)]
+        start = self.lens if self.use_cache else [0] * self.B
+        memos = [self._sample_allowed(b, fulls[b], start[b]) for b in range(self.B)]
+        key = tuple(m[0] for m in memos)
+        if self._bias_memo is None or self._bias_memo[0] != key:  # every rule: same structure -> same mask
+            allowed = [m[1] for m in memos]
+            bias = (self._stack_bias(allowed, q_len=L, past=self.Pmax) if self.use_cache
+                    else self._stack_bias(allowed, q_len=self.Pmax + L, past=0))
+            self._bias_memo = (key, bias)
+        bias = self._bias_memo[1]
+        if self.use_cache:
+            h = self.bb.hidden(windows, bias=bias, cache=self.cache, positions=self._positions(L, self.Pmax))
+            crop_cache(self.cache, self.Pmax)
+            return torch.cat([self.last_hidden, h[:, :-1]], dim=1)
+        n = self.Pmax + L
+        ids = torch.stack([self._left_pad(f, n) for f in fulls])
+        h = self.bb.hidden(ids, bias=bias, cache=None, positions=self._positions(n, 0))
+        return h[:, self.Pmax - 1:self.Pmax + L - 1]
+
+    def restricted_logits(self, hidden: torch.Tensor, kind: int) -> tuple[torch.Tensor, torch.Tensor]:
+        ids = self.image_ids if kind == IMAGE else self.action_ids
+        return self.bb.project(hidden, ids), ids

@@ -91,16 +91,26 @@ def jacobi_decode(ctx: PrefixContext, window: torch.Tensor, block: int = 16, max
 
 
 @torch.no_grad()
-def id_decode(ctx: PrefixContext, window: torch.Tensor, image_steps: int = 16, action_steps: int = 8,
-              seed: int = 42, temperature: float = 1.0, variant: str = "paper") -> DecodeResult:
-    """Independent diffusion: denoise the image part alone, append it to the prefix, then the actions."""
+def id_decode(ctx: PrefixContext, window: torch.Tensor, image_steps: int = 64, action_steps: int = 28,
+              seed: int = 42, temperature: float = 1.0, variant: str = "paper",
+              carry_temperature: bool | None = None) -> DecodeResult:
+    """Independent diffusion: denoise the image part alone, append it to the prefix, then the actions.
+
+    Both phases draw from one generator seeded once, as the released two-stage decoder does. With
+    ``carry_temperature`` (default for ``variant="released"``) the action phase starts from the image phase's
+    final confidence-noise scale (the released loop anneals it to 0, so the actions are ranked by log p alone);
+    without it the action phase restarts from ``temperature``. Released steps: 64 + 28 (CALVIN), 64 + 24 (LIBERO).
+    """
     t0, fw0, lay = time.perf_counter(), ctx.forwards, ctx.layout
     window = window.long().cpu()
+    carry = (variant == "released") if carry_temperature is None else bool(carry_temperature)
     boa = int((window == lay.BOA).nonzero()[0])
-    img = jd3p_decode(ctx, window[:boa], steps=image_steps, seed=seed, temperature=temperature, variant=variant)
+    g = torch.Generator(device=ctx.prefix.device).manual_seed(int(seed))
+    img = jd3p_decode(ctx, window[:boa], steps=image_steps, temperature=temperature, variant=variant, generator=g)
     ctx.extend(img.window)
-    act = jd3p_decode(ctx, window[boa:], steps=action_steps, seed=seed + 1, temperature=temperature,
-                      variant=variant, eoa_freeze=True)
+    act = jd3p_decode(ctx, window[boa:], steps=action_steps, temperature=temperature, variant=variant,
+                      eoa_freeze=True, generator=g, tau0=img.info["tau"] if carry else None)
     out = torch.cat([img.window, act.window])
     return DecodeResult(out, boa + act.positions, ctx.forwards - fw0, time.perf_counter() - t0,
-                        {"decoder": "id", "image_steps": image_steps, "action_steps": action_steps})
+                        {"decoder": "id", "image_steps": image_steps, "action_steps": action_steps,
+                         "carry_temperature": carry})

@@ -59,7 +59,7 @@ def _bpe_pipeline(model):
 class FastTokenizer:
     """One FAST tokenizer: ``params`` plus a trained BPE (``tokenizers.Tokenizer``)."""
 
-    def __init__(self, params: FastParams, bpe, clean_up_spaces: bool = True) -> None:
+    def __init__(self, params: FastParams, bpe, clean_up_spaces: bool = False) -> None:
         if params.min_token is None:
             raise VlaBenchError("FastTokenizer needs min_token (fit one, or load a saved tokenizer)")
         self.params = params
@@ -149,7 +149,9 @@ class FastTokenizer:
         bpe.train_from_iterator(strings, trainer=trainer)
         T = time_horizon or (chunks[0].shape[0] if len({c.shape[0] for c in chunks}) == 1 else None)
         D = action_dim or chunks[0].shape[1]
-        return cls(FastParams(scale, vocab_size, lo, T, D), bpe)
+        # The official fit wraps the BPE with clean_up_tokenization_spaces=False: with clean-up on, a chunk whose
+        # string holds " ." (coefficients min_token+32, min_token+46) or " ," etc. loses the space on decode.
+        return cls(FastParams(scale, vocab_size, lo, T, D), bpe, clean_up_spaces=False)
 
     def save(self, folder) -> Path:
         """Directory format of the official processor: processor_config.json + tokenizer.json."""
@@ -176,10 +178,10 @@ class FastTokenizer:
             if not p.exists():
                 raise VlaBenchError(f"FAST tokenizer folder {folder} has no {p.name}")
         cfg = json.loads(cfg_path.read_text())
-        clean = True
+        clean = False  # transformers' default when tokenizer_config.json does not say
         if (folder / "tokenizer_config.json").exists():
             clean = bool(json.loads((folder / "tokenizer_config.json").read_text())
-                         .get("clean_up_tokenization_spaces", True))
+                         .get("clean_up_tokenization_spaces", False))
         params = FastParams(scale=cfg["scale"], vocab_size=cfg["vocab_size"], min_token=cfg["min_token"],
                             time_horizon=time_horizon or cfg.get("time_horizon"),
                             action_dim=action_dim or cfg.get("action_dim"))

@@ -51,15 +51,6 @@ def gumbel(shape, generator: torch.Generator, device) -> torch.Tensor:
     return -torch.log(-torch.log(u))
 
 
-def _by_kind(ctx: PrefixContext, hidden: torch.Tensor, kinds: torch.Tensor, positions: torch.Tensor):
-    """Yield (kind, positions of that kind, restricted logits, their ids)."""
-    for kind in (IMAGE, ACTION):
-        pos = positions[kinds[positions] == kind]
-        if len(pos):
-            logits, ids = ctx.restricted_logits(hidden[pos], kind)
-            yield kind, pos, logits, ids
-
-
 def _fix_after_eoa(gen: torch.Tensor, kinds: torch.Tensor, frozen: torch.Tensor, mask_id: int, eoa_id: int) -> None:
     hit = ((gen == eoa_id) & (kinds == ACTION)).nonzero()
     if len(hit):
@@ -70,81 +61,155 @@ def _fix_after_eoa(gen: torch.Tensor, kinds: torch.Tensor, frozen: torch.Tensor,
         frozen |= after
 
 
-@torch.no_grad()
-def jd3p_decode(ctx: PrefixContext, window: torch.Tensor, steps: int = 16, seed: int = 42,
-                temperature: float = 1.0, variant: str = "paper", eoa_freeze: bool | None = None) -> DecodeResult:
-    """Denoise ``window`` (init gen window with MASK at unknown positions) after ``ctx``'s prefix."""
-    if variant not in ("paper", "released"):
-        raise ValueError(f"JD3P variant must be 'paper' or 'released', got {variant!r}")
-    t0 = time.perf_counter()
-    lay = ctx.layout
-    gen = window.to(ctx.prefix.device).long().clone()
-    kinds = window_kinds(gen, lay)
-    frozen = torch.zeros_like(gen, dtype=torch.bool)
-    g = torch.Generator(device=gen.device).manual_seed(int(seed))
-    fw0 = ctx.forwards
-    if variant == "paper":
-        eoa_freeze = True if eoa_freeze is None else eoa_freeze
-        for k in range(1, steps + 1):
-            masked = ((gen == lay.MASK) & (kinds != FIXED) & ~frozen).nonzero()[:, 0]
-            if not len(masked):
-                break
-            hidden = ctx.predict(gen)
+class JD3PState:
+    """One sample's denoising state, advanced one step at a time by a caller that runs the forwards.
+
+    ``input_window()`` is what the model sees this step (None when the sample is finished), ``update(hidden,
+    project)`` takes the hidden states [L, H] that predict each window position and ``project(rows, kind)``
+    -> (logits over the allowed ids of ``kind``, those ids). ``jd3p_decode`` (one sample) and
+    ``jd3p_decode_batch`` (B samples, one batched forward per step) drive the same states, so a batch gives
+    exactly what B separate calls give. ``generator``: share one across phases (the released two-stage
+    decoder does); ``tau0``: the released loop's starting confidence-noise scale (carried across phases).
+    """
+
+    def __init__(self, layout, window: torch.Tensor, steps: int, seed: int = 42, temperature: float = 1.0,
+                 variant: str = "paper", eoa_freeze: bool | None = None, device=None,
+                 generator: torch.Generator | None = None, tau0: float | None = None) -> None:
+        if variant not in ("paper", "released"):
+            raise ValueError(f"JD3P variant must be 'paper' or 'released', got {variant!r}")
+        self.lay, self.steps, self.variant, self.temperature = layout, int(steps), variant, float(temperature)
+        device = device if device is not None else window.device
+        self.gen = window.to(device).long().clone()
+        self.kinds = window_kinds(self.gen, layout)
+        self.frozen = torch.zeros_like(self.gen, dtype=torch.bool)
+        self.g = generator if generator is not None else torch.Generator(device=self.gen.device).manual_seed(int(seed))
+        self.eoa_freeze = (variant == "paper") if eoa_freeze is None else bool(eoa_freeze)
+        self.tau = float(temperature if tau0 is None else tau0)
+        self.k, self.forwards, self.done = 0, 0, False
+        self.out = self.gen.clone()
+        self._masked = None
+
+    def _masked_positions(self) -> torch.Tensor:
+        return ((self.gen == self.lay.MASK) & (self.kinds != FIXED) & ~self.frozen).nonzero()[:, 0]
+
+    def input_window(self) -> torch.Tensor | None:
+        """The ids the model sees at the next step, or None when the sample is finished."""
+        if self.done or self.k >= self.steps:
+            self.done = True
+            return None
+        lay = self.lay
+        if self.variant == "paper":
+            inp = self.gen
+        else:
+            inp = self.gen.clone()
+            e = first_eoa(self.gen, lay)
+            if e is not None and e < len(self.gen) - 1:  # the released slice masks everything when e = L-1
+                inp[e + 1:] = lay.MASK
+            if self.eoa_freeze:
+                _fix_after_eoa(self.gen, self.kinds, self.frozen, lay.MASK, lay.EOA)
+        masked = self._masked_positions()
+        if not len(masked):
+            self.done = True
+            return None
+        self._masked = masked
+        return inp
+
+    def _rows(self, hidden, project, positions):
+        for kind in (IMAGE, ACTION):
+            pos = positions[self.kinds[positions] == kind]
+            if len(pos):
+                logits, ids = project(hidden[pos], kind)
+                yield pos, logits, ids
+
+    def update(self, hidden: torch.Tensor, project) -> None:
+        self.k += 1
+        self.forwards += 1
+        k, T, lay, masked, g = self.k, self.steps, self.lay, self._masked, self.g
+        dev = self.gen.device
+        if self.variant == "paper":
             conf, rows = [], []
-            for _, pos, logits, ids in _by_kind(ctx, hidden, kinds, masked):
+            for pos, logits, ids in self._rows(hidden, project, masked):
                 conf.append(torch.softmax(logits, -1).max(-1).values)
                 rows.append((pos, logits, ids))
             conf = torch.cat(conf)
             order = torch.cat([r[0] for r in rows])
-            n = paper_reveal_count(k, steps, len(order))
-            chosen = torch.zeros_like(frozen)
+            n = paper_reveal_count(k, T, len(order))
+            chosen = torch.zeros_like(self.frozen)
             chosen[order[torch.topk(conf, n).indices]] = True
             for pos, logits, ids in rows:
                 sel = chosen[pos].nonzero()[:, 0]
                 if not len(sel):
                     continue
                 lg = logits[sel]
-                if temperature > 0:
-                    lg = lg / temperature + gumbel(lg.shape, g, gen.device)
-                gen[pos[sel]] = ids[lg.argmax(-1)]
-            if eoa_freeze:
-                _fix_after_eoa(gen, kinds, frozen, lay.MASK, lay.EOA)
-        out = gen
-    else:
-        eoa_freeze = False if eoa_freeze is None else eoa_freeze
-        L, tau, out = len(gen), 1.0, gen.clone()
-        for k in range(1, steps + 1):
-            inp = gen.clone()
-            e = first_eoa(gen, lay)
-            if e is not None and e < L - 1:  # the released slice masks everything when e = L-1
-                inp[e + 1:] = lay.MASK
-            if eoa_freeze:
-                _fix_after_eoa(gen, kinds, frozen, lay.MASK, lay.EOA)
-            masked = ((gen == lay.MASK) & (kinds != FIXED) & ~frozen).nonzero()[:, 0]
-            if not len(masked):
-                break
-            hidden = ctx.predict(inp)
-            sampled = gen.clone()
-            p_sel = torch.full((L,), FMAX, device=gen.device)
-            for _, pos, logits, ids in _by_kind(ctx, hidden, kinds, masked):
-                probs = torch.softmax(logits, -1)
-                pick = torch.multinomial(probs, 1, generator=g)
-                sampled[pos] = ids[pick[:, 0]]
-                p_sel[pos] = probs.gather(1, pick)[:, 0]
-            tau *= 1 - k / steps
-            conf = torch.log(p_sel.clamp(min=1e-20)) + tau * gumbel((L,), g, gen.device)
-            m = released_keep_masked(k, steps, L, len(masked))
-            if m > 0:
-                thr = torch.sort(conf).values[m]
-                gen = torch.where(conf < thr, torch.full_like(sampled, lay.MASK), sampled)
-            else:
-                gen = sampled
-            out = sampled
-        out = out.clone()
-        e = first_eoa(out, lay)
-        if e is not None:
-            out[e + 1:][kinds[e + 1:] != FIXED] = lay.MASK
-    e = first_eoa(out, lay)
-    return DecodeResult(window=out.cpu(), positions=len(out) if e is None else e + 1,
-                        forwards=ctx.forwards - fw0, seconds=time.perf_counter() - t0,
-                        info={"variant": variant, "steps": steps})
+                if self.temperature > 0:
+                    lg = lg / self.temperature + gumbel(lg.shape, g, dev)
+                self.gen[pos[sel]] = ids[lg.argmax(-1)]
+            if self.eoa_freeze:
+                _fix_after_eoa(self.gen, self.kinds, self.frozen, lay.MASK, lay.EOA)
+            self.out = self.gen
+            return
+        L = len(self.gen)
+        sampled = self.gen.clone()
+        p_sel = torch.full((L,), FMAX, device=dev)
+        for pos, logits, ids in self._rows(hidden, project, masked):
+            probs = torch.softmax(logits, -1)
+            pick = torch.multinomial(probs, 1, generator=g)
+            sampled[pos] = ids[pick[:, 0]]
+            p_sel[pos] = probs.gather(1, pick)[:, 0]
+        self.tau *= 1 - k / T
+        conf = torch.log(p_sel.clamp(min=1e-20)) + self.tau * gumbel((L,), g, dev)
+        m = released_keep_masked(k, T, L, len(masked))
+        if m > 0:
+            thr = torch.sort(conf).values[m]
+            self.gen = torch.where(conf < thr, torch.full_like(sampled, lay.MASK), sampled)
+        else:
+            self.gen = sampled
+        self.out = sampled
+
+    def result(self, seconds: float = 0.0) -> DecodeResult:
+        out = self.out.clone()
+        if self.variant == "released":
+            e = first_eoa(out, self.lay)
+            if e is not None:
+                out[e + 1:][self.kinds[e + 1:] != FIXED] = self.lay.MASK
+        e = first_eoa(out, self.lay)
+        return DecodeResult(window=out.cpu(), positions=len(out) if e is None else e + 1, forwards=self.forwards,
+                            seconds=seconds, info={"variant": self.variant, "steps": self.steps, "tau": self.tau})
+
+
+@torch.no_grad()
+def jd3p_decode(ctx: PrefixContext, window: torch.Tensor, steps: int = 16, seed: int = 42,
+                temperature: float = 1.0, variant: str = "paper", eoa_freeze: bool | None = None,
+                generator: torch.Generator | None = None, tau0: float | None = None) -> DecodeResult:
+    """Denoise ``window`` (init gen window with MASK at unknown positions) after ``ctx``'s prefix."""
+    t0 = time.perf_counter()
+    st = JD3PState(ctx.layout, window, steps, seed, temperature, variant, eoa_freeze, device=ctx.prefix.device,
+                   generator=generator, tau0=tau0)
+    while (inp := st.input_window()) is not None:
+        st.update(ctx.predict(inp), ctx.restricted_logits)
+    return st.result(time.perf_counter() - t0)
+
+
+@torch.no_grad()
+def jd3p_decode_batch(bctx, windows, steps: int = 16, seeds=42, temperature: float = 1.0, variant: str = "paper",
+                      eoa_freeze: bool | None = None) -> list[DecodeResult]:
+    """JD3P over B samples at once: one batched forward per step (``bctx``: a ``BatchContext``), per-sample
+    masks, schedules, EOA handling and generators. Finished samples are carried along unchanged (their rows
+    are computed and ignored) so the batch shape stays fixed."""
+    t0 = time.perf_counter()
+    windows = [w.long() for w in windows]
+    if isinstance(seeds, int):
+        seeds = [seeds] * len(windows)
+    states = [JD3PState(bctx.layout, w, steps, s, temperature, variant, eoa_freeze, device=bctx.device)
+              for w, s in zip(windows, seeds)]
+    while True:
+        inputs = [st.input_window() for st in states]
+        live = [i for i, x in enumerate(inputs) if x is not None]
+        if not live:
+            break
+        batch = torch.stack([x if x is not None else st.gen for x, st in zip(inputs, states)])
+        hidden = bctx.predict(batch)
+        for i in live:
+            states[i].update(hidden[i], bctx.restricted_logits)
+    dt = time.perf_counter() - t0
+    return [st.result(dt) for st in states]

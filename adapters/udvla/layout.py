@@ -10,7 +10,7 @@ from dataclasses import asdict, dataclass, field
 from vla_bench.types import VlaBenchError
 
 # Offsets from S (spec 1.2 / 7.4).
-_OFF = {"pad": 0, "boa": 201, "eoa": 202, "eol": 203, "eof": 204, "mask": 205, "bos": 206, "eos": 207,
+_OFF = {"pad": 0, "bot": 199, "eot": 200, "boa": 201, "eoa": 202, "eol": 203, "eof": 204, "mask": 205, "bos": 206, "eos": 207,
         "img": 208, "boi": 209, "eoi": 210}
 CODE_OFFSET = 211
 # Qwen byte-level ids of the header characters (single-byte tokens, GPT-2 byte order).
@@ -32,6 +32,7 @@ class TokenLayout:
     action_len: int = 70
     fast_vocab: int = 1024
     text_len: int = 64
+    header_chars: str = ""  # header characters allowed at image positions ("" = those of this layout's views)
 
     def __post_init__(self) -> None:
         if self.base <= 24:
@@ -75,10 +76,16 @@ class TokenLayout:
         return [DIGIT_IDS[ch] if ch != "*" else STAR_ID for ch in f"1*{h}*{w}"]
 
     def header_ids(self) -> list[int]:
-        """All header character ids used by this layout's views (they are allowed at image positions)."""
+        """Header character ids allowed at image positions: ``header_chars`` when set (the released per-suite
+        sets, e.g. CALVIN '1*025'), else every character of this layout's view headers."""
         ids = set()
         for _, h, w in self.views:
             ids.update(self.header(h, w))
+        if self.header_chars:
+            chosen = {DIGIT_IDS[c] if c != "*" else STAR_ID for c in self.header_chars}
+            if not ids <= chosen:
+                raise VlaBenchError(f"header_chars {self.header_chars!r} lack characters of this layout's headers")
+            return sorted(chosen)
         return sorted(ids)
 
     def frame_image(self, codes, h: int, w: int) -> list[int]:

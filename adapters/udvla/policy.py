@@ -1,72 +1,87 @@
 """``UDVLAPolicy``: observation -> tokens -> JD3P (or AR / Jacobi / ID) -> FAST decode -> unnormalise ->
-the suite's action chunk (k, dim), gripper mapped to +-1. The last generated future image is kept
-(``future_images()``) for videos.
+the suite's action chunk (k, dim). The last generated future image is kept (``future_images()``).
+
+The suite comes from the ``suite`` option (a suite or a preset of ``settings.PRESETS``, e.g. ``libero-96``)
+or, when it is not given, from each episode (``EpisodeSpec.suite`` in ``reset``). Its released settings
+(steps, ID steps, chunk, action window, header ids, gripper and rotation conversion) are the defaults;
+every one can be overridden by an option. ``act_batch`` decodes B observations with one batched forward per
+JD3P step (per-sample masks, EOA and generators); it returns what B ``act`` calls return.
 
 Without a checkpoint a tiny random model is built (seeded): real Emu3 code, tiny sizes, the FAST+
-tokenizer when the ``fast-plus`` asset resolves. It produces well-formed, meaningless chunks.
+tokenizer when the ``fast-plus`` asset resolves, byte-level instruction tokens. It produces well-formed,
+meaningless chunks.
 """
 from __future__ import annotations
 
+from dataclasses import replace
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 import torch
 
+from vla_bench.adapters.udvla.settings import PRESETS, SuiteSettings, settings_for
 from vla_bench.policy import BasePolicy
 from vla_bench.types import ActionSpec, EpisodeSpec, Observation, VlaBenchError
 
-# Per-suite camera keys (in layout view order), image transforms and normaliser preset (spec 1.3, 6.4).
-SUITE_DEFAULTS = {
-    "calvin": {"image_keys": ("rgb_static", "rgb_gripper"), "rotate180": False, "normalizer": "calvin"},
-    "libero": {"image_keys": ("agentview", "wrist"), "rotate180": True, "normalizer": "libero"},
-    "simpler": {"image_keys": ("3rd_view_camera",), "rotate180": False, "normalizer": "bridge"},
-}
 DECODERS = ("jd3p", "ar", "jacobi", "id")
+DTYPES = {"float32": torch.float32, "fp32": torch.float32, "bfloat16": torch.bfloat16, "bf16": torch.bfloat16,
+          "float16": torch.float16, "fp16": torch.float16}
+TINY_STEPS = 12
 
 
-def _suite_key(name: str | None) -> str:
-    name = (name or "calvin").lower()
-    for key in SUITE_DEFAULTS:
-        if name.startswith(key):
-            return key
-    return "calvin"
+def _dtype(name) -> torch.dtype:
+    if name is None:
+        return torch.float32
+    if isinstance(name, torch.dtype):
+        return name
+    if str(name).lower() not in DTYPES:
+        raise VlaBenchError(f"udvla: unknown dtype {name!r}; choose one of {', '.join(DTYPES)}")
+    return DTYPES[str(name).lower()]
 
 
 class UDVLAPolicy(BasePolicy):
     name = "udvla"
 
     def __init__(self, checkpoint: str | None = None, decoder: str = "jd3p", steps: int | None = None,
-                 seed: int = 42, device: str = "cpu", variant: str | None = None, mask: str | None = None,
+                 image_steps: int | None = None, action_steps: int | None = None, seed: int = 42,
+                 device: str = "cpu", dtype: str | None = None, variant: str | None = None, mask: str | None = None,
                  kv_cache: bool | None = None, temperature: float = 1.0, suite: str | None = None,
                  image_keys: list[str] | None = None, fast_tokenizer: str | None = None,
-                 normalizer: str | None = None, vq: str | None = None, chunk: int = 10,
-                 action_len: int | None = None) -> None:
+                 normalizer: str | None = None, vq: str | None = None, tokenizer: str | None = None,
+                 chunk: int | None = None, action_len: int | None = None, rotation: str = "maniskill3") -> None:
         if decoder not in DECODERS:
             raise VlaBenchError(f"udvla: unknown decoder {decoder!r}; choose one of {', '.join(DECODERS)}")
         self._options = {k: v for k, v in locals().items() if k not in ("self", "__class__")}
+        if str(device).startswith("cuda") and not torch.cuda.is_available():
+            raise VlaBenchError(f"udvla: device={device!r} but torch sees no CUDA device")
         self.decoder, self.seed, self.device, self.temperature = decoder, int(seed), device, float(temperature)
-        self.chunk, self.suite_key = int(chunk), _suite_key(suite)
-        self.image_keys = tuple(image_keys) if image_keys else None
+        self.dtype = _dtype(dtype)
+        self._suite_opt = suite
+        self.settings: SuiteSettings = settings_for(suite)
+        self._steps_opt, self._image_steps_opt, self._action_steps_opt = steps, image_steps, action_steps
+        self._chunk_opt, self._action_len_opt, self._tokenizer_opt = chunk, action_len, tokenizer
+        self.rotation = rotation
+        self.image_keys_opt = tuple(image_keys) if image_keys else None
         self.normalizer = None
         self.action_spec: ActionSpec | None = None
-        self.last_window = None
+        self.last_window, self.last_windows = None, []
         self.last_info: dict[str, Any] = {}
         self._normalizer_opt = normalizer
-        from vla_bench.adapters.udvla.layout import ByteTextTokenizer
-
-        self.text_tokenizer = ByteTextTokenizer()
+        self._bundle_chunk = None
+        self._released_cfg: dict | None = None
         self.kind = "tiny" if checkpoint is None else None
+        self._folder = None if checkpoint is None else Path(checkpoint)
         if checkpoint is None:
-            self._build_tiny(len(SUITE_DEFAULTS[self.suite_key]["image_keys"]), action_len)
+            self._build_tiny(len(self.settings.views), action_len)
         else:
-            self._load(Path(checkpoint), fast_tokenizer, vq, action_len)
+            self._load(Path(checkpoint), fast_tokenizer, vq)
         released = self.kind == "released"
         self.variant = variant or ("released" if released else "paper")
         self.mask_rule = mask or ("released" if released else "token_level")
         # Prefix caching is exact only when the prefix never attends to the gen window (spec 4.8).
         self.kv_cache = (self.mask_rule != "released") if kv_cache is None else bool(kv_cache)
-        self.steps = int(steps or (72 if self.kind != "tiny" else 12))
+        self._apply_settings(self.settings)
         if normalizer is not None:
             self._set_normalizer(normalizer)
 
@@ -74,23 +89,25 @@ class UDVLAPolicy(BasePolicy):
     def _build_tiny(self, n_views: int, action_len: int | None) -> None:
         from vla_bench.adapters.udvla.backbone import Backbone, build_lm, tiny_config
         from vla_bench.adapters.udvla.fast import FastTokenizer, load_fast_plus, smooth_chunks
-        from vla_bench.adapters.udvla.layout import tiny_layout
+        from vla_bench.adapters.udvla.layout import ByteTextTokenizer, tiny_layout
         from vla_bench.adapters.udvla.vq import TinyVQ
 
-        try:
-            self.fast, self.fast_source = load_fast_plus(), "fast-plus"
-        except VlaBenchError:  # no asset folder: a small tokenizer fitted on seeded smooth chunks
-            self.fast = FastTokenizer.fit(smooth_chunks(500, self.chunk, 7, seed=self.seed, gripper_index=6),
-                                          scale=10, vocab_size=256)
-            self.fast_source = "fitted-smooth-256"
+        if not hasattr(self, "fast"):
+            try:
+                self.fast, self.fast_source = load_fast_plus(), "fast-plus"
+            except VlaBenchError:  # no asset folder: a small tokenizer fitted on seeded smooth chunks
+                self.fast = FastTokenizer.fit(smooth_chunks(500, 10, 7, seed=self.seed, gripper_index=6),
+                                              scale=10, vocab_size=256)
+                self.fast_source = "fitted-smooth-256"
         lay = tiny_layout(fast_vocab=self.fast.vocab_size, gripper=(2, 2) if n_views > 1 else None,
                           action_len=action_len or 70)
-        self.backbone = Backbone(build_lm(tiny_config(lay), seed=self.seed, device=self.device), lay)
+        self.backbone = Backbone(build_lm(tiny_config(lay), seed=self.seed, device=self.device, dtype=self.dtype), lay)
         torch.manual_seed(self.seed)
         self.vq = TinyVQ(codebook_size=lay.codebook).to(self.device).eval()
+        self.text_tokenizer, self.tokenizer_source = ByteTextTokenizer(), "bytes"
         self.kind = "tiny"
 
-    def _load(self, folder: Path, fast_tokenizer: str | None, vq: str | None, action_len: int | None) -> None:
+    def _load(self, folder: Path, fast_tokenizer: str | None, vq: str | None) -> None:
         from vla_bench.adapters.udvla.checkpoint import load_bundle, load_released
         from vla_bench.adapters.udvla.fast import FastTokenizer, load_fast_plus
 
@@ -98,32 +115,56 @@ class UDVLAPolicy(BasePolicy):
             raise VlaBenchError(f"udvla checkpoint {folder} is not a directory")
         if (folder / "udvla.json").exists():
             self.backbone, meta, self.fast, self.vq = load_bundle(folder, self.device)
+            self.backbone.lm.to(dtype=self.dtype)
             self.kind, self.fast_source = "bundle", str(folder / "fast")
             if meta.get("normalizer"):
                 from vla_bench.adapters.udvla.normalize import ActionNormalizer
 
                 self.normalizer = ActionNormalizer.from_dict(meta["normalizer"])
-            self.chunk = int(meta.get("policy", {}).get("chunk", self.chunk))
+            self._bundle_chunk = meta.get("policy", {}).get("chunk")
         else:
             if fast_tokenizer is None:
                 raise VlaBenchError("udvla: a released checkpoint carries no FAST tokenizer; pass "
-                                    "fast_tokenizer=<folder with processor_config.json + tokenizer.json> "
-                                    "(e.g. UD-VLA's fast_calvin_abcd_a10_s50) or fast_tokenizer=fast-plus")
+                                    "fast_tokenizer=<folder with processor_config.json + tokenizer.json> (the "
+                                    f"release's {self.settings.fast_tokenizer} for {self.settings.suite}) or "
+                                    "fast_tokenizer=fast-plus")
             self.fast = load_fast_plus() if fast_tokenizer == "fast-plus" else FastTokenizer.load(fast_tokenizer)
             self.fast_source = fast_tokenizer
-            views = None if self.suite_key != "simpler" else (("static", 25, 25),)
-            self.backbone, _ = load_released(folder, action_len=action_len or (72 if views else 70),
-                                             fast_vocab=self.fast.vocab_size, views=views, device=self.device)
+            s = self.settings
+            self.backbone, self._released_cfg = load_released(
+                folder, action_len=self._action_len_opt or s.action_len, fast_vocab=self.fast.vocab_size,
+                views=s.views, device=self.device, dtype=self.dtype)
             self.kind, self.vq = "released", None
+        self._set_text_tokenizer(folder)
         if self.vq is None:
             if vq is None:
-                raise VlaBenchError("udvla: this checkpoint has no image tokenizer; pass vq=<local folder of an "
-                                    "HF-format Emu3VQVAE (BAAI/Emu3-VisionTokenizer converted)>")
-            from transformers import Emu3VQVAE
+                raise VlaBenchError("udvla: this checkpoint has no image tokenizer; pass vq=<local folder of "
+                                    "BAAI/Emu3-VisionTokenizer (original names, converted on load) or an "
+                                    "HF-format Emu3VQVAE>")
+            from vla_bench.adapters.udvla.vq import load_vq
 
-            from vla_bench.adapters.udvla.vq import Emu3ImageTokenizer
+            self.vq = load_vq(vq, device=self.device)
 
-            self.vq = Emu3ImageTokenizer(Emu3VQVAE.from_pretrained(vq).to(self.device))
+    def _set_text_tokenizer(self, folder: Path | None) -> None:
+        from vla_bench.adapters.udvla.layout import ByteTextTokenizer
+        from vla_bench.adapters.udvla.text import Emu3TextTokenizer, has_emu3_tokenizer
+
+        opt = self._tokenizer_opt
+        if opt == "bytes":
+            self.text_tokenizer, self.tokenizer_source = ByteTextTokenizer(), "bytes"
+            return
+        src = Path(opt) if opt else (folder if folder is not None and has_emu3_tokenizer(folder) else None)
+        if src is None:
+            if self.kind == "released":
+                raise VlaBenchError("udvla: the released model reads Emu3's tiktoken BPE and the checkpoint folder "
+                                    "has no emu3.tiktoken + emu3_vision_tokens.txt; pass tokenizer=<folder with "
+                                    "them> (BAAI/Emu3-Stage1) or tokenizer=bytes (byte tokens, not the released "
+                                    "encoding)")
+            self.text_tokenizer, self.tokenizer_source = ByteTextTokenizer(), "bytes"
+            return
+        tok = Emu3TextTokenizer.from_folder(src, special_start=self.layout.base)
+        tok.check_layout(self.layout)
+        self.text_tokenizer, self.tokenizer_source = tok, f"emu3-tiktoken:{src}"
 
     def _set_normalizer(self, spec) -> None:
         from vla_bench.adapters.udvla.normalize import ActionNormalizer
@@ -133,36 +174,66 @@ class UDVLAPolicy(BasePolicy):
         else:
             self.normalizer = ActionNormalizer.preset(spec)
 
+    def _apply_settings(self, s: SuiteSettings) -> None:
+        """Make ``s`` the active suite settings: layout (released: views, action window, header ids),
+        steps, ID steps and chunk, each unless an option fixed it."""
+        from vla_bench.adapters.udvla.backbone import Backbone
+
+        self.settings = s
+        if self.kind == "released":
+            from vla_bench.adapters.udvla.checkpoint import layout_from_released_config
+
+            lay = layout_from_released_config(self._released_cfg, self._action_len_opt or s.action_len,
+                                              self.fast.vocab_size, s.views)
+            lay = replace(lay, header_chars=s.header_chars)
+            if lay != self.layout:
+                self.backbone = Backbone(self.backbone.lm, lay)
+        elif self.kind == "tiny" and len(self.layout.views) != len(s.views):
+            self._build_tiny(len(s.views), self._action_len_opt)
+        tiny = self.kind == "tiny"
+        self.steps = int(self._steps_opt or (TINY_STEPS if tiny else s.steps))
+        if tiny:
+            img, act = self.steps, max(1, round(self.steps * s.id_action_steps / s.id_image_steps))
+        else:
+            img, act = s.id_image_steps, s.id_action_steps
+        self.image_steps = int(self._image_steps_opt or img)
+        self.action_steps = int(self._action_steps_opt or act)
+        self.chunk = int(self._chunk_opt or self._bundle_chunk or s.chunk)
+
     @property
     def layout(self):
         return self.backbone.layout
 
+    @property
+    def image_keys(self) -> tuple[str, ...]:
+        return self.image_keys_opt or self.settings.image_keys
+
     # ---- policy API
     def reset(self, episode: EpisodeSpec, action_spec: ActionSpec) -> None:
         super().reset(episode, action_spec)
-        key = _suite_key(getattr(episode, "suite", None))
+        if self._suite_opt is None:  # the suite of the episode decides
+            episode_suite = getattr(episode, "suite", None)
+            s = settings_for(episode_suite) if episode_suite else self.settings
+            if s is not self.settings:
+                self._apply_settings(s)
         n_views = len(self.layout.views)
-        want = len(self.image_keys or SUITE_DEFAULTS[key]["image_keys"])
-        if want != n_views:
-            if self.kind != "tiny":
-                raise VlaBenchError(f"udvla: suite {key!r} gives {want} camera(s) but the checkpoint layout "
-                                    f"has {n_views} views; pass image_keys with {n_views} names")
-            self._build_tiny(want, None)
-        self.suite_key = key
+        if len(self.image_keys) != n_views:
+            raise VlaBenchError(f"udvla: suite {self.settings.suite!r} gives {len(self.image_keys)} camera(s) but "
+                                f"the checkpoint layout has {n_views} views; pass image_keys with {n_views} names")
         if self.normalizer is None or (self._normalizer_opt is None and self.kind != "bundle"):
-            self._set_normalizer(self._normalizer_opt or SUITE_DEFAULTS[key]["normalizer"])
+            self._set_normalizer(self._normalizer_opt or self.settings.normalizer)
         if action_spec.dim != self.normalizer.dim:
             raise VlaBenchError(f"udvla: the suite's actions have {action_spec.dim} dimensions, the action "
                                 f"normaliser has {self.normalizer.dim}")
 
     def _images(self, obs: Observation) -> list[np.ndarray]:
-        keys = self.image_keys or SUITE_DEFAULTS[self.suite_key]["image_keys"]
+        keys = self.image_keys
         missing = [k for k in keys if k not in obs.images]
         if missing:
             raise VlaBenchError(f"udvla: observation has no camera {missing[0]!r} (it has "
                                 f"{', '.join(sorted(obs.images)) or 'none'}); set image_keys")
         imgs = [np.asarray(obs.images[k]) for k in keys]
-        if SUITE_DEFAULTS[self.suite_key]["rotate180"]:
+        if self.settings.rotate180:
             imgs = [im[::-1, ::-1] for im in imgs]
         return imgs
 
@@ -179,42 +250,80 @@ class UDVLAPolicy(BasePolicy):
         text = self.text_tokenizer.encode(obs.instruction or "", max_len=lay.text_len)
         return torch.tensor(lay.prefix(text, codes))
 
+    def _window(self) -> torch.Tensor:
+        lay = self.layout
+        return torch.tensor(lay.masked_frame() + lay.masked_action_window())
+
     @torch.no_grad()
     def generate(self, prefix: torch.Tensor):
         from vla_bench.adapters.udvla.context import PrefixContext
         from vla_bench.adapters.udvla.decoders import ar_decode, id_decode, jacobi_decode
         from vla_bench.adapters.udvla.jd3p import jd3p_decode
 
-        lay = self.layout
-        window = torch.tensor(lay.masked_frame() + lay.masked_action_window())
+        window = self._window()
         if self.decoder in ("ar", "jacobi"):
             ctx = PrefixContext(self.backbone, prefix, "causal", use_cache=True)
             return ar_decode(ctx, window) if self.decoder == "ar" else jacobi_decode(ctx, window, seed=self.seed)
         ctx = PrefixContext(self.backbone, prefix, self.mask_rule, use_cache=self.kv_cache,
                             extra_action_id=self.variant == "released")
         if self.decoder == "id":
-            return id_decode(ctx, window, image_steps=self.steps, action_steps=max(1, self.steps // 2),
+            return id_decode(ctx, window, image_steps=self.image_steps, action_steps=self.action_steps,
                              seed=self.seed, temperature=self.temperature, variant=self.variant)
         return jd3p_decode(ctx, window, steps=self.steps, seed=self.seed, temperature=self.temperature,
                            variant=self.variant)
 
-    def act(self, obs: Observation) -> np.ndarray:
-        if self.action_spec is None:
-            raise VlaBenchError("udvla: call reset(episode, action_spec) before act()")
-        lay = self.layout
-        res = self.generate(self.encode_observation(obs))
-        self.last_window = res.window
+    @torch.no_grad()
+    def generate_batch(self, prefixes: list[torch.Tensor]):
+        """JD3P: one batched forward per step over all prefixes. Other decoders: one call per prefix."""
+        if self.decoder != "jd3p" or len(prefixes) == 1:
+            return [self.generate(p) for p in prefixes]
+        from vla_bench.adapters.udvla.context import BatchContext
+        from vla_bench.adapters.udvla.jd3p import jd3p_decode_batch
+
+        bctx = BatchContext(self.backbone, prefixes, self.mask_rule, use_cache=self.kv_cache,
+                            extra_action_id=self.variant == "released")
+        window = self._window()
+        return jd3p_decode_batch(bctx, [window] * len(prefixes), steps=self.steps, seeds=self.seed,
+                                 temperature=self.temperature, variant=self.variant)
+
+    def _to_actions(self, res) -> tuple[np.ndarray, dict]:
+        lay, spec, s = self.layout, self.action_spec, self.settings
         tokens = lay.fast_from_action_window(res.window[lay.image_len:].tolist())
-        spec = self.action_spec
         norm = np.clip(self.fast.decode(tokens, self.chunk, spec.dim), -1, 1)
+        ok = self.fast.last_decode_ok
         actions = self.normalizer.unnormalize(norm)
         gi = spec.gripper_index
-        if gi is not None:
+        preset_norm = self._normalizer_opt is None and self.kind != "bundle"
+        threshold = s.gripper_threshold if preset_norm else None
+        if s.rotation == "rpy->axangle" and spec.dim == 7 and gi == 6:
+            from vla_bench.adapters.udvla.actions import bridge_to_simpler
+
             mid = 0.5 * (self.normalizer.q01[gi] + self.normalizer.q99[gi])
-            actions[:, gi] = np.where(actions[:, gi] > mid, 1.0, -1.0)
-        self.last_info = {"fast_tokens": len(tokens), "fast_ok": self.fast.last_decode_ok,
-                          "positions": res.positions, "forwards": res.forwards, "seconds": res.seconds}
-        return actions.astype(np.float64)
+            actions = bridge_to_simpler(actions, self.rotation, threshold if threshold is not None else mid)
+        elif gi is not None:
+            if threshold is None:
+                threshold = 0.5 * (self.normalizer.q01[gi] + self.normalizer.q99[gi])
+            actions[:, gi] = np.where(actions[:, gi] > threshold, 1.0, -1.0)
+        info = {"fast_tokens": len(tokens), "fast_ok": ok, "positions": res.positions, "forwards": res.forwards,
+                "seconds": res.seconds}
+        return actions.astype(np.float64), info
+
+    def act(self, obs: Observation) -> np.ndarray:
+        return self.act_batch([obs])[0]
+
+    def act_batch(self, observations: list[Observation]) -> list[np.ndarray]:
+        if self.action_spec is None:
+            raise VlaBenchError("udvla: call reset(episode, action_spec) before act()")
+        results = self.generate_batch([self.encode_observation(o) for o in observations])
+        out, infos = [], []
+        for res in results:
+            a, info = self._to_actions(res)
+            out.append(a)
+            infos.append(info)
+        self.last_windows = [r.window for r in results]
+        self.last_window = self.last_windows[-1]
+        self.last_info = infos[-1] if len(infos) == 1 else {**infos[-1], "batch": len(infos), "per_sample": infos}
+        return out
 
     @torch.no_grad()
     def future_images(self) -> dict[str, np.ndarray]:
@@ -224,14 +333,16 @@ class UDVLAPolicy(BasePolicy):
         from vla_bench.adapters.udvla.vq import to_uint8
 
         lay = self.layout
-        keys = self.image_keys or SUITE_DEFAULTS[self.suite_key]["image_keys"]
         out = {}
-        for key, codes, (_, h, w) in zip(keys, lay.codes_from_frame(self.last_window.tolist()), lay.views):
+        for key, codes, (_, h, w) in zip(self.image_keys, lay.codes_from_frame(self.last_window.tolist()), lay.views):
             grid = torch.tensor([max(c, 0) for c in codes]).view(1, h, w).to(self.device)
             out[key] = to_uint8(self.vq.decode(grid)[0])
         return out
 
     def config(self) -> dict[str, Any]:
+        preset = next((k for k, v in PRESETS.items() if v is self.settings), self.settings.suite)
         return {**self._options, "resolved": {
-            "kind": self.kind, "variant": self.variant, "mask": self.mask_rule, "kv_cache": self.kv_cache,
-            "steps": self.steps, "fast": self.fast_source, "layout": self.layout.to_dict()}}
+            "kind": self.kind, "suite": preset, "variant": self.variant, "mask": self.mask_rule,
+            "kv_cache": self.kv_cache, "steps": self.steps, "id_steps": [self.image_steps, self.action_steps],
+            "chunk": self.chunk, "dtype": str(self.dtype).replace("torch.", ""), "fast": self.fast_source,
+            "tokenizer": self.tokenizer_source, "layout": self.layout.to_dict()}}

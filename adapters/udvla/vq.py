@@ -3,8 +3,14 @@
 ``Emu3ImageTokenizer`` wraps transformers' ``Emu3VQVAE`` (the real one: codebook 32768).
 ``TinyVQ`` is a small VQ-VAE with the same interface, trainable on CPU for tests and small experiments.
 ``preprocess`` is UD-VLA's resize to grid*8 (bicubic, rescale, mean=std=0.5), done with torch.
+``load_vq`` reads either an HF-format ``Emu3VQVAE`` folder or BAAI's original ``Emu3-VisionTokenizer``
+folder (remote-code parameter names), converting the latter (``convert_baai_vq_state_dict``).
 """
 from __future__ import annotations
+
+import json
+import re
+from pathlib import Path
 
 import numpy as np
 import torch
@@ -117,3 +123,118 @@ class TinyVQ(nn.Module):
             losses.append(float(loss.detach()))
         self.eval()
         return losses
+
+
+# ---- BAAI Emu3-VisionTokenizer -> transformers Emu3VQVAE
+# The renames transformers applies in models/emu3/convert_emu3_weights_to_hf.py (KEYS_TO_MODIFY_MAPPING), in
+# the same order, for a standalone VQ-VAE: that script also prefixes model.vqmodel. because it builds the
+# whole Emu3ForConditionalGeneration; Emu3VQVAE's own keys have no prefix. BAAI's attention projections are
+# 1x1 convolutions ([C, C, 1, 1]); transformers uses linear layers ([C, C]).
+BAAI_VQ_RENAMES = (
+    (r"\.q\.", ".q_proj."),
+    (r"\.k\.", ".k_proj."),
+    (r"\.v\.", ".v_proj."),
+    (r"\.proj_out\.", ".out_proj."),
+    (r"mid\.attn_1\.norm\.", "mid.attn_norm."),
+    (r"attn\.0\.norm\.", "attn_norms.0."),
+    (r"attn\.1\.norm\.", "attn_norms.1."),
+    (r"attn\.2\.norm\.", "attn_norms.2."),
+    (r"attn\.3\.norm\.", "attn_norms.3."),
+    (r"\.down\.", ".down_block.down."),
+    (r"\.up\.", ".up_block.up."),
+    (r"\.mid\.", ".middle_block."),
+)
+_ATTN_CONV = ("q", "k", "v", "proj_out")
+# BAAI config field -> Emu3VQVAEConfig field
+BAAI_VQ_CONFIG = {"codebook_size": "codebook_size", "embed_dim": "embed_dim", "z_channels": "latent_channels",
+                  "double_z": "double_latent", "in_channels": "in_channels", "out_channels": "out_channels",
+                  "temporal_downsample_factor": "temporal_downsample_factor", "ch": "base_channels",
+                  "ch_mult": "channel_multiplier", "num_res_blocks": "num_res_blocks",
+                  "attn_resolutions": "attn_resolutions"}
+
+
+def baai_vq_key_to_hf(key: str) -> str:
+    for old, new in BAAI_VQ_RENAMES:
+        key = re.sub(old, new, key)
+    return key
+
+
+def convert_baai_vq_state_dict(state: dict) -> dict:
+    """BAAI remote-code VQ-VAE parameter names/shapes -> ``transformers.Emu3VQVAE`` ones."""
+    out = {}
+    for key, value in state.items():
+        parts = key.split(".")
+        if len(parts) > 1 and parts[-1] == "weight" and parts[-2] in _ATTN_CONV and value.ndim == 4:
+            if tuple(value.shape[2:]) != (1, 1):
+                raise VlaBenchError(f"BAAI VQ attention weight {key} is not a 1x1 convolution: {tuple(value.shape)}")
+            value = value.reshape(value.shape[0], value.shape[1])
+        new = baai_vq_key_to_hf(key)
+        if new in out:
+            raise VlaBenchError(f"BAAI VQ conversion maps two parameters onto {new!r}")
+        out[new] = value
+    return out
+
+
+def is_baai_vq_config(cfg: dict) -> bool:
+    return "ch" in cfg or "ch_mult" in cfg or str(cfg.get("model_type", "")).lower() == "emu3visionvq"
+
+
+def hf_vq_config_from_baai(cfg: dict):
+    """A BAAI ``config.json`` dict -> ``Emu3VQVAEConfig``. The attention width (HF ``hidden_size``) is the
+    channel count at the attention levels, which is base * the last multiplier for the released config."""
+    from transformers import Emu3VQVAEConfig
+
+    kw = {new: cfg[old] for old, new in BAAI_VQ_CONFIG.items() if old in cfg}
+    ch, mult = int(cfg.get("ch", 256)), list(cfg.get("ch_mult", [1, 2, 2, 4]))
+    widths = {ch * mult[i] for i in cfg.get("attn_resolutions", [3]) if i < len(mult)} | {ch * mult[-1]}
+    if len(widths) != 1:
+        raise VlaBenchError(f"BAAI VQ config has attention at levels of different widths {sorted(widths)}; "
+                            "Emu3VQVAE uses one attention width")
+    return Emu3VQVAEConfig(**kw, hidden_size=widths.pop(), num_attention_heads=1,
+                           attention_dropout=float(cfg.get("dropout", 0.0)))
+
+
+def _read_weights(folder: Path) -> dict:
+    import torch as _torch
+    from safetensors.torch import load_file
+
+    index = folder / "model.safetensors.index.json"
+    if index.exists():
+        state = {}
+        for f in sorted(set(json.loads(index.read_text())["weight_map"].values())):
+            state.update(load_file(str(folder / f)))
+        return state
+    if (folder / "model.safetensors").exists():
+        return load_file(str(folder / "model.safetensors"))
+    if (folder / "pytorch_model.bin").exists():
+        return _torch.load(folder / "pytorch_model.bin", map_location="cpu", weights_only=True)
+    raise VlaBenchError(f"{folder} has no model.safetensors(.index.json) or pytorch_model.bin")
+
+
+def load_baai_vq(folder, device: str = "cpu", dtype: torch.dtype = torch.float32):
+    """BAAI's ``Emu3-VisionTokenizer`` folder (config.json + weights under the original names) -> Emu3VQVAE,
+    loaded strictly after conversion."""
+    from transformers import Emu3VQVAE
+
+    folder = Path(folder)
+    cfg = json.loads((folder / "config.json").read_text())
+    model = Emu3VQVAE(hf_vq_config_from_baai(cfg))
+    state = convert_baai_vq_state_dict(_read_weights(folder))
+    try:
+        model.load_state_dict(state, strict=True)
+    except RuntimeError as exc:
+        raise VlaBenchError(f"converted BAAI VQ weights do not match Emu3VQVAE: {exc}") from exc
+    return model.to(device=device, dtype=dtype).eval()
+
+
+def load_vq(folder, device: str = "cpu", dtype: torch.dtype = torch.float32) -> Emu3ImageTokenizer:
+    """An image tokenizer folder in either format: HF ``Emu3VQVAE`` (model_type emu3_vqgan) or BAAI's."""
+    from transformers import Emu3VQVAE
+
+    folder = Path(folder)
+    if not (folder / "config.json").exists():
+        raise VlaBenchError(f"VQ folder {folder} has no config.json")
+    cfg = json.loads((folder / "config.json").read_text())
+    if is_baai_vq_config(cfg):
+        return Emu3ImageTokenizer(load_baai_vq(folder, device, dtype))
+    return Emu3ImageTokenizer(Emu3VQVAE.from_pretrained(folder).to(device=device, dtype=dtype))
