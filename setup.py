@@ -7,4 +7,6 @@ for pkg, folder in ROOTS.items():
     packages.append(pkg)
     packages += [f"{pkg}.{p}" for p in find_packages(folder)]
 
-setup(packages=packages, package_dir=ROOTS, include_package_data=True)
+# The published reference rows (vla_bench/reference/*.csv) are package data: a non-editable install has them.
+setup(packages=packages, package_dir=ROOTS, include_package_data=True,
+      package_data={"vla_bench": ["reference/*.csv", "reference/README.md"]})

@@ -1,8 +1,8 @@
 """Structure and consistency checks for the UD-VLA paper reference tables.
 
-The CSVs under ``results/reference/`` come from
+The CSVs under ``vla_bench/reference/`` (package data) come from
 ``/work/shared/reference/ud-vla-paper.tex`` (UD-VLA, ICLR 2026 submission);
-see ``results/reference/README.md``.  These tests check:
+see ``vla_bench/reference/README.md``.  These tests check:
 
 * each file has exactly the expected columns, with no duplicate rows;
 * rates are fractions in [0, 1] and CALVIN average lengths are in [0, 5];
@@ -23,7 +23,7 @@ from pathlib import Path
 import pandas as pd
 import pytest
 
-REF_DIR = Path(__file__).resolve().parents[1] / "results" / "reference"
+REF_DIR = Path(__file__).resolve().parents[1] / "vla_bench" / "reference"
 
 CALVIN_COLUMNS = ["method", "split", "task1", "task2", "task3", "task4", "task5", "avg_len", "source"]
 LIBERO_COLUMNS = ["method", "spatial", "object", "goal", "long", "average", "source"]
@@ -303,3 +303,61 @@ def test_decoding_speedup_and_delta(decoding) -> None:
     _check_consistency(
         rest, "avg_len_delta", lambda r: r["avg_len"] - ar["avg_len"], 1e-6, DECODING_DELTA_INCONSISTENT
     )
+
+
+# --------------------------------------------------------------------------- package data
+
+
+def test_reference_csvs_are_found_through_the_package() -> None:
+    from importlib import resources
+
+    from vla_bench import report
+
+    for name in EXPECTED_SOURCE:
+        assert resources.files("vla_bench").joinpath("reference", name).is_file()
+        assert report.reference_path(name).is_file()
+
+
+def _copy_source(dst: Path) -> Path:
+    """The checkout without the venv, git data and build outputs (the wheel is built from the copy, so the
+    build never writes into the shared checkout)."""
+    import shutil
+
+    root = Path(__file__).resolve().parents[1]
+    skip = {".venv", ".git", "build", "dist", "results", ".pytest_cache", "__pycache__", "benchmarks"}
+    shutil.copytree(root, dst, ignore=lambda d, names: [n for n in names if n in skip or n.endswith(".egg-info")])
+    return dst
+
+
+@pytest.mark.slow
+def test_a_wheel_ships_the_reference_csvs(tmp_path) -> None:
+    """A non-editable install has the published rows: the wheel lists them, and an unpacked wheel on
+    sys.path (nothing else of the checkout) finds them with importlib.resources."""
+    import json
+    import subprocess
+    import sys
+    import zipfile
+
+    src = _copy_source(tmp_path / "src")
+    out = tmp_path / "wheels"
+    subprocess.run([sys.executable, "-m", "pip", "wheel", "--no-deps", "--no-build-isolation", "-q", str(src),
+                    "-w", str(out)], check=True, capture_output=True, text=True, cwd=tmp_path)
+    wheel = next(out.glob("vla_bench-*.whl"))
+    with zipfile.ZipFile(wheel) as z:
+        names = set(z.namelist())
+        for name in EXPECTED_SOURCE:
+            assert f"vla_bench/reference/{name}" in names, sorted(n for n in names if "reference" in n)
+        z.extractall(tmp_path / "site")
+    code = ("import json; from importlib import resources; import vla_bench, vla_bench.report as r; "
+            "names = %r; "
+            "print(json.dumps([vla_bench.__file__] "
+            "+ [resources.files('vla_bench').joinpath('reference', n).is_file() for n in names] "
+            "+ [len(r.reference_frame(r.ReportLayout(tables=(), reference_csv='calvin.csv')))]))"
+            % (sorted(EXPECTED_SOURCE),))
+    site = tmp_path / "site"
+    res = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, cwd=tmp_path,
+                         env={"PYTHONPATH": str(site), "PATH": "/usr/bin:/bin", "HOME": str(tmp_path)})
+    assert res.returncode == 0, res.stderr
+    found = json.loads(res.stdout.strip().splitlines()[-1])
+    assert found[0].startswith(str(site)), f"imported {found[0]}, not the unpacked wheel"
+    assert found[1:-1] == [True] * len(EXPECTED_SOURCE) and found[-1] == 10

@@ -9,6 +9,7 @@ from __future__ import annotations
 import json
 from collections import defaultdict
 from dataclasses import dataclass, field
+from importlib import resources
 from pathlib import Path
 from typing import Any
 
@@ -21,7 +22,8 @@ from vla_bench.suite import Column, ReportLayout, default_layout
 from vla_bench.suite import Table as TableLayout
 from vla_bench.types import EpisodeResult, VlaBenchError
 
-REFERENCE_DIR = Path(__file__).resolve().parent.parent / "results" / "reference"
+# Published rows ship as package data (vla_bench/reference/*.csv), so a non-editable install has them.
+REFERENCE_DIR = Path(str(resources.files("vla_bench").joinpath("reference")))
 EMPTY = "–"
 SCHEMA_VERSION = 1
 
@@ -143,9 +145,14 @@ def _column_cell(col: Column, results: list[EpisodeResult], done: dict[str, dict
 def reference_frame(layout: ReportLayout) -> pd.DataFrame | None:
     if not layout.reference_csv:
         return None
-    path = Path(layout.reference_csv)
-    path = path if path.is_absolute() else REFERENCE_DIR / path
+    path = reference_path(layout.reference_csv)
     return pd.read_csv(path) if path.exists() else None
+
+
+def reference_path(name: str) -> Path:
+    """A reference CSV: an absolute path as given, else the file of that name in the package data."""
+    path = Path(name)
+    return path if path.is_absolute() else REFERENCE_DIR / path
 
 
 def _summary(spec: TableLayout, layout: ReportLayout, cells, reference: bool, ci: bool) -> Table:

@@ -70,14 +70,22 @@ class Table:
 @dataclass(frozen=True)
 class ReportLayout:
     """What a suite's report shows. ``split_titles`` renames splits in cells and column headers;
-    ``reference_csv``: a file name in ``results/reference/`` (or an absolute path) with one published row
-    per method (column ``method``; ``reference_split`` names its split column, if any)."""
+    ``reference_csv``: a file name in ``vla_bench/reference/`` (package data; or an absolute path) with one
+    published row per method (column ``method``; ``reference_split`` names its split column, if any).
+
+    The HTML report's plots (``vla_bench.html_report``): ``plots`` names the kinds drawn, each a generic
+    function of this layout: ``"rates"`` (a bar chart of every summary table's rate columns, Wilson
+    whiskers), ``"chain_length"`` (how many subtasks in a row each episode completed; only when
+    ``chain_length > 1``), ``"breakdown"`` (one bar per task / subtask of every per_task / per_subtask
+    table). ``plot_reference``: the published methods drawn beside ours (``None``: all of them)."""
 
     tables: tuple[Table, ...]
     split_titles: dict[str, str] = field(default_factory=dict, hash=False)
     reference_csv: str | None = None
     reference_split: str | None = None
     chain_length: int = 1
+    plots: tuple[str, ...] = ("rates", "chain_length", "breakdown")
+    plot_reference: tuple[str, ...] | None = None
 
 
 def default_layout(suite: str) -> ReportLayout:
