@@ -5,8 +5,8 @@ from pathlib import Path
 
 import numpy as np
 
-from vla_bench.policy import BasePolicy
-from vla_bench.types import ActionSpec, EpisodeSpec, Observation, VlaBenchError
+from vla_bench.policy import Session, SessionPolicy
+from vla_bench.types import ActionSpec, Observation, VlaBenchError
 
 
 def _noop(spec: ActionSpec) -> np.ndarray:
@@ -18,7 +18,7 @@ def _noop(spec: ActionSpec) -> np.ndarray:
     return a
 
 
-class RandomPolicy(BasePolicy):
+class RandomPolicy(SessionPolicy):
     """Uniform actions inside the suite's ActionSpec range; the gripper is a random ±1 when binary.
 
     Seeded per episode from (seed, episode seed) so reruns and resumed runs act identically.
@@ -32,31 +32,32 @@ class RandomPolicy(BasePolicy):
             raise VlaBenchError(f"random policy: chunk must be >= 1, got {chunk}")
         self.seed, self.chunk, self.scale = seed, chunk, scale
 
-    def reset(self, episode: EpisodeSpec, action_spec: ActionSpec) -> None:
-        super().reset(episode, action_spec)
-        self.rng = np.random.default_rng([self.seed, episode.seed & 0xFFFFFFFF, episode.index])
+    def reset(self, session: Session) -> None:
+        if "rng" not in session.state:  # once per episode (CALVIN also resets at every subtask)
+            ep = session.episode
+            session.state["rng"] = np.random.default_rng([self.seed, ep.seed & 0xFFFFFFFF, ep.index])
 
-    def act(self, obs: Observation) -> np.ndarray:
-        spec = self.action_spec
+    def act(self, session: Session, obs: Observation) -> np.ndarray:
+        spec, rng = session.action_spec, session.state["rng"]
         low, high = np.asarray(spec.low), np.asarray(spec.high)
         mid, half = (low + high) / 2, (high - low) / 2 * self.scale
-        a = self.rng.uniform(mid - half, mid + half, size=(self.chunk, spec.dim))
+        a = rng.uniform(mid - half, mid + half, size=(self.chunk, spec.dim))
         if spec.gripper_index is not None:
-            a[:, spec.gripper_index] = self.rng.choice([-1.0, 1.0], size=self.chunk)
+            a[:, spec.gripper_index] = rng.choice([-1.0, 1.0], size=self.chunk)
         return a
 
 
-class ZeroPolicy(BasePolicy):
+class ZeroPolicy(SessionPolicy):
     """The no-op policy: zero motion, gripper held open. A floor for every success rate."""
 
     name = "zero"
     cameras = ()
 
-    def act(self, obs: Observation) -> np.ndarray:
-        return _noop(self.action_spec)
+    def act(self, session: Session, obs: Observation) -> np.ndarray:
+        return _noop(session.action_spec)
 
 
-class ReplayPolicy(BasePolicy):
+class ReplayPolicy(SessionPolicy):
     """Replays recorded actions: a ``.npy`` (T, dim) array for every episode, or an ``.npz`` with one
     array per episode id. After the recording runs out it sends no-ops."""
 
@@ -77,8 +78,8 @@ class ReplayPolicy(BasePolicy):
         self._options["path"] = str(p.resolve())  # the file as found, wherever the run started
         self.chunk = chunk
 
-    def reset(self, episode: EpisodeSpec, action_spec: ActionSpec) -> None:
-        super().reset(episode, action_spec)
+    def reset(self, session: Session) -> None:
+        episode, action_spec = session.episode, session.action_spec
         actions = self.table.get(episode.episode_id, self.table.get(None))
         if actions is None:
             raise VlaBenchError(f"replay policy: the recording has no actions for episode {episode.episode_id!r}")
@@ -87,12 +88,12 @@ class ReplayPolicy(BasePolicy):
             raise VlaBenchError(
                 f"replay policy: recorded actions have shape {actions.shape}, the suite needs (T, {action_spec.dim})"
             )
-        self.actions = actions
+        session.state["actions"] = actions
 
-    def act(self, obs: Observation) -> np.ndarray:
+    def act(self, session: Session, obs: Observation) -> np.ndarray:
         # Index by the episode step the runner reports, not a private counter: CALVIN resets policies at
         # every subtask and the runner drops the rest of a chunk when a subtask changes.
-        t = obs.step
-        if t >= len(self.actions):
-            return _noop(self.action_spec)
-        return self.actions[t:t + self.chunk]
+        t, actions = obs.step, session.state["actions"]
+        if t >= len(actions):
+            return _noop(session.action_spec)
+        return actions[t:t + self.chunk]

@@ -4,6 +4,7 @@ import pytest
 
 from vla_bench import registry
 from vla_bench.episode import Job, run_episode
+from vla_bench.policy import Session
 from vla_bench.suite import EnvConfig
 from vla_bench.testing import ToyEnv, ToySuite
 from vla_bench.types import ActionSpec, VlaBenchError
@@ -22,8 +23,9 @@ def test_random_is_seeded_per_episode():
     acts = []
     for seed in (0, 0, 1):
         p = registry.make_policy("random", seed=seed, chunk=4)
-        p.reset(spec, ToyEnv.action_spec)
-        acts.append(p.act(None))
+        session = Session.start(spec, ToyEnv.action_spec)
+        p.reset(session)
+        acts.append(p.act(session, None))
     assert acts[0].shape == (4, 3) and np.array_equal(acts[0], acts[1]) and not np.array_equal(acts[0], acts[2])
     assert set(np.unique(acts[0][:, 2])) <= {-1.0, 1.0} and np.abs(acts[0]).max() <= 1.0
 
@@ -31,8 +33,9 @@ def test_random_is_seeded_per_episode():
 def test_zero_holds_the_gripper_open_in_the_suites_convention():
     p = registry.make_policy("zero")
     libero_like = ActionSpec(dim=7, low=(-1,) * 7, high=(1,) * 7, gripper_index=6, gripper_open=-1.0)
-    p.reset(ToySuite().episodes("main")[0], libero_like)
-    assert p.act(None).tolist() == [0, 0, 0, 0, 0, 0, -1.0]
+    session = Session.start(ToySuite().episodes("main")[0], libero_like)
+    p.reset(session)
+    assert p.act(session, None).tolist() == [0, 0, 0, 0, 0, 0, -1.0]
     result = rollout(registry.make_policy("zero"))
     assert result.error is None and not result.success and result.metrics["final_xy"] == [0.0, 0.0]
 

@@ -106,7 +106,7 @@ def test_expert_needs_the_privileged_channel(episodes):
 
 
 def test_expert_rejects_absolute_actions(episodes):
-    from vla_bench.suites.calvin.env import ABSOLUTE_SPEC
+    from vla_bench.suites.calvin.protocol import ABSOLUTE_SPEC
 
     with pytest.raises(VlaBenchError, match="relative"):
         CalvinExpertPolicy().reset(episodes[0], ABSOLUTE_SPEC)

@@ -14,6 +14,7 @@ from typing import Any, Protocol
 import numpy as np
 
 from vla_bench import registry
+from vla_bench.policy import PerSession, Session, as_policy
 from vla_bench.suite import EnvConfig
 from vla_bench.types import ActionError, EpisodeResult, EpisodeSpec, Observation, StepResult
 
@@ -90,18 +91,24 @@ def write_video(frames, folder: Path, name: str, fps: float) -> str | None:
 
 def run_episode(env, policy, spec: EpisodeSpec, job: Job, attempt: int = 1,
                 observers: tuple[EpisodeObserver, ...] = ()) -> EpisodeResult:
-    """Roll out one episode; never raises for policy/simulator errors (they become ``result.error``)."""
+    """Roll out one episode; never raises for policy/simulator errors (they become ``result.error``).
+
+    The episode's state inside the policy is a ``Session``; the chunk is executed here, step by step, and
+    its remainder dropped when a subtask changes, so the policy is asked only when a new chunk is needed."""
     t0 = time.perf_counter()
     steps, res = 0, None
     action_spec = env.action_spec
+    policy = as_policy(policy, getattr(policy, "name", "policy"))
+    session = None
     try:
         obs = env.reset(spec)
-        policy.reset(spec, action_spec)
+        session = Session.start(spec, action_spec)
+        policy.reset(session)
         for o in observers:
             o.start(spec, obs)
         while True:
             obs.step = steps
-            chunk = action_spec.validate(policy.act(obs))
+            chunk = action_spec.validate(policy.act_batch([session], [obs])[0])
             for a in chunk:
                 res = env.step(a)
                 steps += 1
@@ -113,7 +120,7 @@ def run_episode(env, policy, spec: EpisodeSpec, job: Job, attempt: int = 1,
             if res.done:
                 break
             if res.subtask_changed and job.reset_policy_each_subtask:
-                policy.reset(spec, action_spec)
+                policy.reset(session)
         summary = env.summary()
         result = EpisodeResult(
             episode_id=spec.episode_id, index=spec.index, task=spec.task, success=bool(res.success),
@@ -121,7 +128,7 @@ def run_episode(env, policy, spec: EpisodeSpec, job: Job, attempt: int = 1,
             subtasks=list(summary.get("subtasks", [])), metrics=dict(summary.get("metrics", {})),
         )
     except Exception as exc:  # the episode fails with its reason; the run goes on
-        where = "action" if isinstance(exc, ActionError) else "episode"
+        where = "action" if isinstance(exc, ActionError) else getattr(exc, "error_kind", "episode")
         tb = traceback.extract_tb(exc.__traceback__)
         loc = f" (at {Path(tb[-1].filename).name}:{tb[-1].lineno})" if tb else ""
         result = EpisodeResult(
@@ -130,6 +137,11 @@ def run_episode(env, policy, spec: EpisodeSpec, job: Job, attempt: int = 1,
             attempt=attempt, error=f"{type(exc).__name__}: {exc}{loc}",
             metrics={"error_kind": where},
         )
+    if session is not None:
+        try:
+            policy.end(session)
+        except Exception:  # a failing clean-up must not change the episode's result
+            pass
     result.wall_time = time.perf_counter() - t0
     for o in observers:
         o.end(result)
@@ -147,7 +159,7 @@ class Worker:
     def __init__(self, job: Job):
         self.job = job
         self.suite = registry.make_suite(job.suite, **job.suite_options)
-        self.policy = registry.make_policy(job.policy, **job.policy_options)
+        self.policy = as_policy(registry.make_policy(job.policy, **job.policy_options), job.policy)
         cameras = self.policy.cameras
         if job.video_dir and cameras == ():
             cameras = None  # a video needs pixels even when the policy does not
@@ -159,7 +171,8 @@ class Worker:
 
     def policy_config(self) -> dict[str, Any]:
         """The policy as built (what the manifest records), including env-facing overrides."""
-        return {"name": self.job.policy, "class": type(self.policy).__name__, "options": self.policy.config(),
+        built = self.policy.inner if isinstance(self.policy, PerSession) else self.policy
+        return {"name": self.job.policy, "class": type(built).__name__, "options": self.policy.config(),
                 "cameras": None if self.policy.cameras is None else list(self.policy.cameras),
                 "image_size": self.env_config.image_size, "privileged": self.env_config.privileged}
 

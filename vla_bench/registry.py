@@ -158,9 +158,8 @@ def suite_class(name: str) -> Any | None:
 
 
 def make_policy(name: str, **options: Any) -> Any:
-    from vla_bench.policy import as_policy
-
-    policy = as_policy(_construct("policy", name, resolve("policy", name), options), name)
+    """Build a policy as its class defines it (``policy.as_policy`` adapts a simple one to sessions)."""
+    policy = _construct("policy", name, resolve("policy", name), options)
     if not getattr(policy, "name", None) or getattr(policy, "name") == "policy":
         try:
             policy.name = name

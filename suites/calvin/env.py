@@ -31,24 +31,9 @@ import numpy as np
 
 from vla_bench.suite import EnvConfig
 from vla_bench.suites.calvin import oracle, sequences
+from vla_bench.suites.calvin.protocol import ABSOLUTE_SPEC, EP_LEN, RELATIVE_SPEC
 from vla_bench.suites.calvin.sim import CAMERAS, CalvinSim
-from vla_bench.types import ActionError, ActionSpec, EpisodeSpec, Observation, StepResult, SubtaskResult, VlaBenchError
-
-EP_LEN = 360
-NAMES = ("x", "y", "z", "roll", "pitch", "yaw", "gripper")
-GRIPPER = "+1 open, -1 close (any float is binarised: +1 if a[6] > 0 else -1, as upstream's policy wrapper)"
-
-RELATIVE_SPEC = ActionSpec(
-    dim=7, low=(-1.0,) * 7, high=(1.0,) * 7, mode="relative", names=NAMES, gripper_index=6,
-    gripper_convention=GRIPPER, binary_gripper=True,
-    frame="world-frame TCP deltas: 0.02 m and 0.05 rad (PyBullet Euler) per unit, added to a target pose "
-          "that is set at reset and never re-synced; the env does not clip (as upstream)",
-)
-ABSOLUTE_SPEC = ActionSpec(
-    dim=7, low=(-1.0, -1.0, 0.0, -np.pi, -np.pi, -np.pi, -1.0), high=(1.0, 1.0, 1.5, np.pi, np.pi, np.pi, 1.0),
-    mode="absolute", names=NAMES, gripper_index=6, gripper_convention=GRIPPER, binary_gripper=True,
-    frame="world-frame TCP pose: position (m) and PyBullet Euler (rad); IK to joint targets, no clipping",
-)
+from vla_bench.types import ActionError, EpisodeSpec, Observation, StepResult, SubtaskResult, VlaBenchError
 
 
 def camera_names(cameras) -> tuple[str, ...]:
