@@ -1,8 +1,12 @@
 """One LIBERO episode env per worker: rebuilds the task scene only when the task changes.
 
-Follows the OpenVLA/openpi loop: ``seed``, ``reset``, ``set_init_state(init_states[k])``, 10 no-op wait
-steps, then at most ``max_steps`` policy actions; the first step where LIBERO's goal check holds ends the
-episode with success. Images are the robosuite frames with both axes reversed (the 180-degree flip the
+Episode k is trial k of the published loop (UD-VLA / OpenVLA / openpi: one env per task, ``seed`` once,
+then per trial ``reset``, ``set_init_state(init_states[k])``), 10 no-op wait steps, then at most
+``max_steps`` policy actions; the first step where LIBERO's goal check holds ends the episode with success.
+``reset`` places the fixture bodies from NumPy's global RNG and the init state does not restore them, so
+before each reset we put back the RNG state (and LIBERO's property-sampler count) that the published loop
+has before its reset k (``replay.py``): the layout is a function of (task, seed, k) alone, whichever worker
+runs the episode, in whatever order, whatever the policy draws from ``numpy.random``. Images are the robosuite frames with both axes reversed (the 180-degree flip the
 published evaluations feed their policies).
 """
 from __future__ import annotations
@@ -14,6 +18,7 @@ import numpy as np
 from vla_bench.suite import EnvConfig
 from vla_bench.types import ActionSpec, EpisodeSpec, Observation, StepResult, SubtaskResult, VlaBenchError
 from vla_bench.suites.libero import protocol as P
+from vla_bench.suites.libero import replay as R
 from vla_bench.suites.libero import tasks as T
 from vla_bench.suites.libero.runtime import import_libero_envs
 
@@ -126,6 +131,8 @@ class LiberoEnv:
 
             env = ControlEnv(**kwargs, use_camera_obs=False, has_offscreen_renderer=False)
         self._env, self._key = env, (split, task_id)
+        # One copy of the task's open/close/turn-on samplers; every hard reset appends another (see replay.py).
+        self._property_samplers = list(env.env.object_property_initializers)
 
     def _set_camera_stubs(self, on: bool) -> None:
         """Skip rendering frames nobody sees (set_init_state, the first 9 wait steps) by swapping the camera
@@ -168,8 +175,7 @@ class LiberoEnv:
         if self._key != (split, task_id):
             self._build(split, task_id)
         env = self._env
-        env.seed(episode.seed)  # global numpy RNG, as upstream; placement is then overwritten by the init state
-        env.reset()
+        self._reset_as_trial(split, task_id, k, episode.seed)
         self._real_sensors: dict[str, Any] = {}
         self._set_camera_stubs(True)
         try:
@@ -183,6 +189,33 @@ class LiberoEnv:
                 self._set_camera_stubs(False)
         self._spec, self._steps, self._done, self._success, self._success_step = episode, 0, False, False, None
         return self._observation(raw)
+
+    def _reset_as_trial(self, split: str, task_id: int, k: int, seed: int) -> None:
+        """``reset()`` as the published loop's reset k: same RNG state, same property-sampler count.
+
+        Leaves the global RNG where the published loop has it after reset k (the env draws nothing more
+        until the next reset), so a policy sees the same numpy.random stream at the start of episode k."""
+        hard = self._opts["hard_reset"]
+        plan = R.plan_for(split, task_id, seed, hard)
+        inner = self._env.env
+        for _ in range(2):
+            inner.object_property_initializers = self._property_samplers * int(plan.loads[k])
+            np.random.set_state(plan.state(k))
+            self._env.reset()
+            if not hard:
+                return  # soft reset (deviation): model carry-over between episodes is not replayed
+            per = len(self._property_samplers)
+            loads_after = len(inner.object_property_initializers) // per if per else 0
+            if plan.matches(k + 1, np.random.get_state()) and loads_after == plan.loads[k + 1]:
+                return
+            if plan.method == "official":
+                break
+            # The fast replay disagreed with a real reset: recompute by running the published loop itself.
+            plan = R.plan_for(split, task_id, seed, hard, method="official", refresh=True)
+        raise VlaBenchError(
+            f"libero {split} task {task_id} trial {k}: reset() drew from the RNG differently from the published "
+            "loop's replay; the fixture layout would not be the official one"
+        )
 
     def step(self, action: np.ndarray) -> StepResult:
         if self._spec is None:
@@ -228,11 +261,18 @@ class LiberoEnv:
             images=images,
             proprio=proprio_from_obs(raw),
             instruction=self._spec.instructions[0] if self._spec else "",
-            state={k: np.array(raw[k], dtype=np.float64) for k in ROBOT_STATE_KEYS if k in raw},
+            state=self._state(raw),
             subtask=self._spec.task if self._spec else None,
             step=self._steps,
             privileged=self._privileged() if self.privileged else None,
         )
+
+    @staticmethod
+    def _state(raw: dict[str, Any]) -> dict[str, np.ndarray]:
+        state = {k: np.array(raw[k], dtype=np.float64) for k in ROBOT_STATE_KEYS if k in raw}
+        if "object-state" in raw:  # robosuite's concatenated object observables (pos, quat, to-eef of each object)
+            state["object_state"] = np.array(raw["object-state"], dtype=np.float64)
+        return state
 
     def _privileged(self) -> dict[str, Any]:
         """Ground truth for scripted experts. Quaternions are (x, y, z, w), like robosuite's observations."""

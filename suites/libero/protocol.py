@@ -1,12 +1,15 @@
-"""The standard LIBERO evaluation protocol (OpenVLA / openpi) as data. Imports no simulator."""
+"""The standard LIBERO evaluation protocol (UD-VLA / OpenVLA / openpi) as data. Imports no simulator."""
 from __future__ import annotations
 
 from importlib import metadata
 from typing import Any
 
+from vla_bench.suites.libero.replay import PLAN_FORMAT as REPLAY_FORMAT
 from vla_bench.types import EvalProtocol
 
-VERSION = "libero-openpi-openvla-1"
+# 2: episode k reproduces the published loop's trial k (fixture layout included: RNG replayed, see replay.py);
+# default seed 0 (UD-VLA, OpenVLA) with the named presets below.
+VERSION = "libero-trialk-2"
 SPLITS = ("libero_spatial", "libero_object", "libero_goal", "libero_10", "libero_90")
 DEFAULT_SPLIT = "libero_spatial"
 # Longest training demos: 193 / 254 / 270 / 505 / 373 steps.
@@ -15,8 +18,19 @@ NUM_WAIT_STEPS = 10
 DUMMY_ACTION = (0.0, 0.0, 0.0, 0.0, 0.0, 0.0, -1.0)  # hold still, gripper open
 NUM_INIT_STATES = 50
 RENDER_SIZE = 256
-ENV_SEED = 7  # openpi; OpenVLA calls env.seed(0) (same trajectories: the init state overrides placement)
-OFFICIAL_SEEDS = (0, 7)
+# The published loops differ (for the env) only in the seed passed once to env.seed() per task env; the seed
+# moves the fixture bodies, which the init states do not hold. Preset name -> env seed.
+PRESETS = {
+    "openvla": 0,  # OpenVLA run_libero_eval.py and UD-VLA evaluate_libero_emu.py: env.seed(0)
+    "openpi": 7,  # openpi examples/libero/main.py: env.seed(args.seed), seed = 7
+}
+DEFAULT_PROTOCOL = "openvla"
+ENV_SEED = PRESETS[DEFAULT_PROTOCOL]
+EPISODE_LAYOUT = (
+    "episode k = trial k of the published loop: one env per task, env.seed(env_seed) once, reset() k+1 times "
+    "(hard reset), set_init_state(init_states[k]); NumPy's global RNG state and LIBERO's property-sampler count "
+    "before reset k are replayed, so the fixture layout does not depend on worker, order or policy"
+)
 CONTROL_FREQ = 20
 CONTROLLER = "OSC_POSE"
 TASK_ORDER_INDEX = 0
@@ -36,14 +50,14 @@ def package_versions() -> dict[str, str]:
     return out
 
 
-def deviations(image_size: int, hard_reset: bool, env_seed: int) -> tuple[str, ...]:
-    """Names of the non-official options in force (empty under the official settings)."""
+def deviations(image_size: int, hard_reset: bool, env_seed: int, protocol: str = DEFAULT_PROTOCOL) -> tuple[str, ...]:
+    """Names of the non-official options in force (empty under the official settings of the preset)."""
     out = []
     if image_size != RENDER_SIZE:
         out.append(f"render_size={image_size}")
     if not hard_reset:
         out.append("soft_reset")
-    if env_seed not in OFFICIAL_SEEDS:
+    if env_seed != PRESETS[protocol]:
         out.append(f"env_seed={env_seed}")
     return tuple(out)
 
@@ -57,7 +71,11 @@ def make_protocol(split: str, options: dict[str, Any], checksums: dict[str, str]
         "num_init_states": NUM_INIT_STATES,
         "trials_per_task": NUM_INIT_STATES,
         "task_order_index": TASK_ORDER_INDEX,
+        "protocol": options["protocol"],
         "env_seed": options["env_seed"],
+        "env_seed_calls": "once per task env, before trial 0 (numpy.random.seed)",
+        "episode_layout": EPISODE_LAYOUT,
+        "rng_replay_format": REPLAY_FORMAT,
         "cameras": list(CAMERAS),
         "camera_names_robosuite": list(CAMERAS.values()),
         "render_size": options["image_size"],
@@ -76,7 +94,8 @@ def make_protocol(split: str, options: dict[str, Any], checksums: dict[str, str]
         suite="libero",
         split=split,
         version=VERSION,
+        control_hz=float(CONTROL_FREQ),
         constants=constants,
-        deviations=deviations(options["image_size"], options["hard_reset"], options["env_seed"]),
+        deviations=deviations(options["image_size"], options["hard_reset"], options["env_seed"], options["protocol"]),
         asset_checksums=checksums,
     )
