@@ -25,8 +25,8 @@ from vla_bench.policy import BasePolicy
 from vla_bench.types import ActionSpec, EpisodeSpec, Observation, VlaBenchError
 
 DECODERS = ("jd3p", "ar", "jacobi", "id")
-DTYPES = {"float32": torch.float32, "fp32": torch.float32, "bfloat16": torch.bfloat16, "bf16": torch.bfloat16,
-          "float16": torch.float16, "fp16": torch.float16}
+DTYPES = {"float32": torch.float32, "fp32": torch.float32, "float64": torch.float64, "bfloat16": torch.bfloat16,
+          "bf16": torch.bfloat16, "float16": torch.float16, "fp16": torch.float16}
 TINY_STEPS = 12
 
 
