@@ -1,0 +1,86 @@
+"""Results do not depend on worker count, episode order or resume (project issue #11), for every suite.
+
+The same few cheap episodes (a scripted expert, state only) go through ``runner.evaluate`` with one worker,
+two workers, one worker in reversed order, and as a resume (first episode alone, then the rest in a new
+worker). Every per-episode result (success, subtasks completed, steps, per-subtask outcome) must be equal.
+"""
+from __future__ import annotations
+
+import importlib.util
+import os
+
+import pytest
+
+from vla_bench.runner import EvalConfig, evaluate
+from vla_bench.store import final_results, read_results
+
+try:
+    from vla_bench.backends import LocalBackend
+except ImportError:  # before the core split runner.py into backends.py
+    from vla_bench.runner import LocalBackend
+
+os.environ.setdefault("VLA_BENCH_ASSETS", os.path.join(os.path.dirname(__file__), "..", "..", "shared", "assets"))
+
+
+def _have(*modules: str) -> bool:
+    return all(importlib.util.find_spec(m) is not None for m in modules)
+
+
+# suite -> evaluate() arguments: 3-4 episodes that end quickly under the suite's expert
+CASES = {
+    # three official sequences; the expert completes 5, 3 and 5 subtasks (320-490 steps each, ~1 s)
+    "calvin": pytest.param(dict(suite="calvin", policy="calvin-expert", split="ABC_D", episodes=3),
+                           marks=[pytest.mark.calvin,
+                                  pytest.mark.skipif(not _have("pybullet"), reason="pybullet not installed")]),
+    # three trials of one task (the case where trial order could matter), ~100 steps each
+    "libero": pytest.param(dict(suite="libero", policy="libero-expert", split="libero_spatial", episodes=3),
+                           marks=[pytest.mark.libero, pytest.mark.slow,
+                                  pytest.mark.skipif(not _have("robosuite", "libero"), reason="LIBERO not installed")]),
+    # one episode of each 60-step task (the eggplant task, 120 steps, left out); successes and failures
+    "simpler": pytest.param(dict(suite="simpler", policy="simpler-expert", episodes_per_task=1, episodes=3),
+                            marks=[pytest.mark.simpler, pytest.mark.slow,
+                                   pytest.mark.skipif(not _have("mani_skill"), reason="mani_skill not installed")]),
+}
+
+
+class ReversedOrder:
+    """One worker process that receives the episodes last-first (the runner keeps the suite's order)."""
+
+    def __init__(self):
+        self.inner = LocalBackend(1)
+
+    def run(self, job, episodes, on_result, *args, **kwargs):
+        return self.inner.run(job, list(episodes)[::-1], on_result, *args, **kwargs)
+
+
+def _records(run_dir):
+    return read_results(run_dir / "episodes.jsonl")
+
+
+def _key(records):
+    out = {}
+    for r in final_results(records):
+        assert r.error is None, f"{r.episode_id}: {r.error}"
+        out[r.episode_id] = (r.success, r.subtasks_completed, r.steps,
+                             [(s.name, s.success, s.steps) for s in r.subtasks])
+    return out
+
+
+@pytest.mark.parametrize("case", list(CASES.values()), ids=list(CASES))
+def test_results_independent_of_workers_order_and_resume(case, tmp_path):
+    def run(name, backend=None, **over):
+        cfg = EvalConfig(**{**case, **over}, results_dir=str(tmp_path), run_name=name, progress=False)
+        return evaluate(cfg, backend)
+
+    w1 = _records(run("w1", workers=1))
+    one = _key(w1)
+    assert len(one) == case["episodes"]
+    two = _key(_records(run("w2", workers=2)))
+    rev = _records(run("rev", backend=ReversedOrder()))
+    assert [r.episode_id for r in rev] == [r.episode_id for r in w1][::-1], "the reversed run ran last-first"
+    rev = _key(rev)
+    run("resume", workers=1, episodes=1)  # an interrupted run ...
+    resumed = _key(_records(run("resume", workers=1)))  # ... resumed: the rest run in a new worker
+    assert one == two, "1 vs 2 workers"
+    assert one == rev, "in order vs reversed"
+    assert one == resumed, "whole run vs resume"
