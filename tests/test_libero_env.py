@@ -68,7 +68,7 @@ def test_frames_match_the_bare_libero_loop_flipped(suite, spec):
                               camera_heights=96, camera_widths=96, camera_names=["agentview"])
     try:
         obs = env.reset(spec)
-        bare.seed(7)
+        bare.seed(0)  # the default protocol (openvla): episode 0 = trial 0 after env.seed(0)
         bare.reset()
         raw = bare.set_init_state(T.init_states("libero_spatial", 0)[0])
         for _ in range(10):

@@ -43,7 +43,7 @@ def test_episodes_ten_tasks_times_fifty_init_states(suite, split):
         assert e.init_state == {"task_id": t, "init_state_index": k}
         assert e.episode_id == f"t{t:02d}_e{k:02d}"
         assert e.task == tasks[t] and e.subtasks == (tasks[t],)
-        assert e.max_steps == FOUR[split] and e.seed == 7 and e.split == split
+        assert e.max_steps == FOUR[split] and e.seed == 0 and e.split == split  # env.seed(0): UD-VLA, OpenVLA
     assert EpisodeSpec.from_dict(eps[123].to_dict()) == eps[123]
 
 
@@ -81,10 +81,12 @@ def test_protocol_constants(suite):
         assert c["num_steps_wait"] == 10 and c["wait_action"] == [0, 0, 0, 0, 0, 0, -1]
         assert c["render_size"] == 256 and c["image_flip"] == "rot180"
         assert c["cameras"] == ["agentview", "wrist"]
-        assert c["env_seed"] == 7 and c["num_init_states"] == 50 and c["task_order_index"] == 0
+        assert c["env_seed"] == 0 and c["protocol"] == "openvla"
+        assert c["num_init_states"] == 50 and c["task_order_index"] == 0
+        assert c["episode_layout"].startswith("episode k = trial k of the published loop")
         assert c["hard_reset"] is True
         assert c["versions"]["robosuite"] == "1.4.0"
-        assert p.deviations == ()
+        assert p.deviations == () and p.version == "libero-trialk-2" and p.control_hz == 20
         assert len(p.asset_checksums) == 20 and "missing" not in p.asset_checksums.values()
     assert suite.protocol("libero_90").constants["max_steps"] == 400
 
@@ -94,8 +96,28 @@ def test_pixel_changing_options_are_deviations(suite):
     odd = LiberoSuite(image_size=224, hard_reset=False, env_seed=3).protocol("libero_spatial")
     assert odd.deviations == ("render_size=224", "soft_reset", "env_seed=3")
     assert odd.fingerprint() != official.fingerprint()
-    assert LiberoSuite(env_seed=0).protocol("libero_spatial").deviations == ()  # OpenVLA's seed
-    assert suite.options() == {"image_size": 256, "hard_reset": True, "env_seed": 7}
+    assert LiberoSuite(env_seed=0).protocol("libero_spatial").deviations == ()  # OpenVLA's seed, the default
+    assert LiberoSuite(env_seed=7).protocol("libero_spatial").deviations == ("env_seed=7",)  # not openvla's
+    assert suite.options() == {"protocol": "openvla", "env_seed": 0, "image_size": 256, "hard_reset": True}
+
+
+def test_openpi_preset_seeds_7_and_is_its_own_protocol(suite):
+    openpi = make_suite("libero", protocol="openpi")
+    assert openpi.options() == {"protocol": "openpi", "env_seed": 7, "image_size": 256, "hard_reset": True}
+    assert {e.seed for e in openpi.episodes("libero_goal")} == {7}
+    p, official = openpi.protocol("libero_goal"), suite.protocol("libero_goal")
+    assert p.deviations == () and p.constants["protocol"] == "openpi" and p.constants["env_seed"] == 7
+    assert p.fingerprint() != official.fingerprint()  # a report never merges the two
+    assert make_suite("libero", protocol="openpi", env_seed=7).protocol("libero_goal").fingerprint() == p.fingerprint()
+    assert make_suite("libero", protocol="openpi", env_seed=0).protocol("libero_goal").deviations == ("env_seed=0",)
+    # What a run's manifest records (suite_options) rebuilds the same protocol.
+    again = make_suite("libero", **openpi.options())
+    assert again.protocol("libero_goal").fingerprint() == p.fingerprint()
+    from vla_bench.registry import parse_options
+
+    assert make_suite("libero", **parse_options(["protocol=openpi"])).options()["env_seed"] == 7
+    with pytest.raises(VlaBenchError, match="protocol must be one of"):
+        make_suite("libero", protocol="lerobot")
 
 
 def test_bad_suite_input(suite):

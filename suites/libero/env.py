@@ -16,7 +16,7 @@ from typing import Any
 import numpy as np
 
 from vla_bench.suite import EnvConfig
-from vla_bench.types import ActionSpec, EpisodeSpec, Observation, StepResult, SubtaskResult, VlaBenchError
+from vla_bench.types import ActionError, ActionSpec, EpisodeSpec, Observation, StepResult, SubtaskResult, VlaBenchError
 from vla_bench.suites.libero import protocol as P
 from vla_bench.suites.libero import replay as R
 from vla_bench.suites.libero import tasks as T
@@ -224,7 +224,7 @@ class LiberoEnv:
             raise VlaBenchError("libero: step() called after the episode ended; call reset() first")
         a = np.asarray(action, dtype=np.float64)
         if a.shape != (7,) or not np.all(np.isfinite(a)):
-            raise VlaBenchError(f"libero: an action must be 7 finite floats, got shape {a.shape}")
+            raise ActionError(f"libero: an action must be 7 finite floats, got shape {a.shape}")
         raw, reward, done, _ = self._env.step(a)
         self._steps += 1
         success = bool(done)  # LIBERO sets done = check_success(); robosuite's own horizon (1000) is never reached

@@ -62,7 +62,8 @@ def deviations(image_size: int, hard_reset: bool, env_seed: int, protocol: str =
     return tuple(out)
 
 
-def make_protocol(split: str, options: dict[str, Any], checksums: dict[str, str]) -> EvalProtocol:
+def make_protocol(split: str, options: dict[str, Any], checksums: dict[str, str],
+                  tasks: tuple[str, ...] = ()) -> EvalProtocol:
     constants = {
         "max_steps": MAX_STEPS[split],
         "num_steps_wait": NUM_WAIT_STEPS,
@@ -95,6 +96,7 @@ def make_protocol(split: str, options: dict[str, Any], checksums: dict[str, str]
         split=split,
         version=VERSION,
         control_hz=float(CONTROL_FREQ),
+        max_steps={t: MAX_STEPS[split] for t in tasks},
         constants=constants,
         deviations=deviations(options["image_size"], options["hard_reset"], options["env_seed"], options["protocol"]),
         asset_checksums=checksums,

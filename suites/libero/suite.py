@@ -97,7 +97,7 @@ class LiberoSuite:
 
     def protocol(self, split: str | None = None) -> EvalProtocol:
         split = check_split(self, split)
-        return P.make_protocol(split, self._options, T.checksums(split))
+        return P.make_protocol(split, self._options, T.checksums(split), tuple(self.tasks(split)))
 
     def make_env(self, config: EnvConfig | None = None):
         from vla_bench.suites.libero.env import LiberoEnv
