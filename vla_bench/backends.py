@@ -29,14 +29,16 @@ class Backend(Protocol):
     worker's policy as built (``Worker.policy_config``) through ``on_ready``."""
 
     def run(self, job: Job, episodes: list[EpisodeSpec], on_result: OnResult,
-            on_ready: OnReady | None = None) -> None: ...
+            on_ready: OnReady | None = None, attempts: dict[str, int] | None = None) -> None: ...
 
 
 class InProcessBackend:
     """Runs episodes in the calling process (debugging, profiling; no crash isolation, no timeout)."""
 
     def run(self, job: Job, episodes: list[EpisodeSpec], on_result: OnResult,
-            on_ready: OnReady | None = None) -> None:
+            on_ready: OnReady | None = None, attempts: dict[str, int] | None = None) -> None:
+        if job.service_addresses:
+            raise VlaBenchError("--policy-workers needs env worker processes (--workers 1 or more)")
         if job.episode_timeout:
             raise VlaBenchError("--episode-timeout needs worker processes (--workers 1 or more): an episode "
                                 "running in the driver's own process cannot be stopped safely")
@@ -44,7 +46,7 @@ class InProcessBackend:
         if on_ready:
             on_ready(worker.policy_config())
         try:
-            queue = deque((s, 1) for s in episodes)
+            queue = deque((s, (attempts or {}).get(s.episode_id, 1)) for s in episodes)
             while queue:
                 spec, attempt = queue.popleft()
                 result = worker.run(spec, attempt)
@@ -67,12 +69,13 @@ def _die_with_parent() -> None:
             pass
 
 
-def _worker_main(job: Job, conn) -> None:
+def _worker_main(job: Job, conn, index: int = 0) -> None:
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # the driver handles Ctrl-C and stops workers itself
     signal.signal(signal.SIGTERM, signal.SIG_DFL)
     _die_with_parent()
+    _quiet_stdout()
     try:
-        worker = Worker(job)
+        worker = Worker(job, index)
     except BaseException as exc:
         msg = str(exc) if isinstance(exc, VlaBenchError) else f"{type(exc).__name__}: {exc}\n{traceback.format_exc()}"
         conn.send(("init_error", msg))
@@ -90,6 +93,92 @@ def _worker_main(job: Job, conn) -> None:
         pass  # the driver went away: nothing to report to
     finally:
         worker.close()
+
+
+def _quiet_stdout() -> None:
+    """Simulators print banners straight to file descriptor 1 (PyBullet's build time, argv[0]=...), which
+    would overwrite the driver's progress bar: a worker's fd 1 goes to /dev/null; its warnings use stderr."""
+    import os
+
+    try:
+        sys.stdout.flush()
+        devnull = os.open(os.devnull, os.O_WRONLY)
+        os.dup2(devnull, 1)
+        os.close(devnull)
+    except OSError:
+        pass
+
+
+class _Services:
+    """The policy service processes of a run (``Job.service_addresses``), restarted when one dies."""
+
+    def __init__(self, ctx, job: Job):
+        self.ctx, self.job = ctx, job
+        self.procs: list[Any] = [None] * len(job.service_addresses)
+        self.ready: list[Any] = [None] * len(job.service_addresses)
+        self.restarts = 0
+
+    def start(self, i: int, on_ready: OnReady | None) -> None:
+        import os
+
+        from vla_bench.service import ServiceConfig, serve_forever
+
+        job = self.job
+        addr = job.service_addresses[i]
+        if os.path.exists(addr):
+            os.unlink(addr)
+        cfg = ServiceConfig(addr, job.service_authkey, job.max_batch, job.max_wait_ms)
+        parent, child = self.ctx.Pipe()
+        proc = self.ctx.Process(target=serve_forever, args=(job.policy, job.policy_options, cfg, child),
+                                daemon=True)
+        proc.start()
+        child.close()
+        if not parent.poll(600):
+            proc.kill()
+            raise VlaBenchError("the policy service did not start within 600 s")
+        try:
+            kind, payload = parent.recv()
+        except EOFError:
+            proc.join(5)
+            raise VlaBenchError(f"the policy service died while starting ({_exit_reason(proc.exitcode)})")
+        if kind == "init_error":
+            proc.join(5)
+            raise VlaBenchError(f"could not start the policy service:\n{payload}")
+        if on_ready:
+            on_ready(payload)
+        self.procs[i], self.ready[i] = proc, parent
+
+    def start_all(self, on_ready: OnReady | None) -> None:
+        for i in range(len(self.procs)):
+            self.start(i, on_ready)
+
+    def sentinels(self) -> list[Any]:
+        return [p.sentinel for p in self.procs if p is not None]
+
+    def check(self, on_ready: OnReady | None, limit: int) -> None:
+        """Restart any service that died (its in-flight episodes fail on their workers and are retried)."""
+        for i, p in enumerate(self.procs):
+            if p is not None and not p.is_alive():
+                p.join(1)
+                self.restarts += 1
+                print(f"policy service {i} died ({_exit_reason(p.exitcode).replace('worker', 'service')}); "
+                      "restarting it", file=sys.stderr)
+                if self.restarts > limit:
+                    raise VlaBenchError(f"the policy service died {self.restarts} times; giving up")
+                self.start(i, on_ready)
+
+    def stop(self) -> None:
+        for p, r in zip(self.procs, self.ready):
+            if r is not None:
+                try:
+                    r.send(None)
+                except (OSError, BrokenPipeError):
+                    pass
+        for p in self.procs:
+            if p is not None:
+                p.join(10)
+                if p.is_alive():
+                    p.kill()
 
 
 def _exit_reason(code: int | None) -> str:
@@ -111,6 +200,7 @@ class _Slot:
     ready: bool = False
     current: tuple[EpisodeSpec, int] | None = None
     started: float = 0.0
+    retire: bool = False
 
 
 class LocalBackend:
@@ -123,18 +213,23 @@ class LocalBackend:
         self.max_worker_restarts = max_worker_restarts
 
     def run(self, job: Job, episodes: list[EpisodeSpec], on_result: OnResult,
-            on_ready: OnReady | None = None) -> None:
+            on_ready: OnReady | None = None, attempts: dict[str, int] | None = None) -> None:
         import multiprocessing as mp
         from multiprocessing.connection import wait
 
         ctx = mp.get_context("spawn")
-        queue = deque((s, 1) for s in episodes)
+        attempts = attempts or {}
+        queue = deque((s, attempts.get(s.episode_id, 1)) for s in episodes)
         slots: list[_Slot] = []
         restarts = 0
+        spawned = 0
+        services = _Services(ctx, job)
 
         def spawn() -> _Slot:
+            nonlocal spawned
             parent, child = ctx.Pipe()
-            proc = ctx.Process(target=_worker_main, args=(job, child), daemon=True)
+            proc = ctx.Process(target=_worker_main, args=(job, child, spawned), daemon=True)
+            spawned += 1
             proc.start()
             child.close()
             return _Slot(proc, parent)
@@ -145,16 +240,22 @@ class LocalBackend:
             on_result(result)
             if retryable(result, job.max_attempts):
                 queue.appendleft((spec, attempt + 1))
+                slot.retire = result.metrics.get("error_kind") != "service"  # a retry runs on a fresh worker
 
         try:
+            services.start_all(on_ready)
+            if job.service_addresses:
+                on_ready = None  # the served policy was recorded; workers report the same one
             slots = [spawn() for _ in range(min(self.workers, len(queue)))]
             while queue or any(s.current for s in slots):
+                services.check(None, self.max_worker_restarts)
                 for s in slots:
                     if s.ready and s.current is None and queue:
                         s.current = queue.popleft()
                         s.started = time.monotonic()
                         s.conn.send((s.current[0].to_dict(), s.current[1]))
-                ready = wait([s.conn for s in slots] + [s.proc.sentinel for s in slots], timeout=1.0)
+                ready = wait([s.conn for s in slots] + [s.proc.sentinel for s in slots] + services.sentinels(),
+                             timeout=1.0)
                 for s in list(slots):
                     dead = False
                     if s.conn in ready or s.proc.sentinel in ready:
@@ -173,6 +274,17 @@ class LocalBackend:
                             dead = True
                         if not s.proc.is_alive():
                             dead = True
+                    if s.retire and s.current is None and not dead:
+                        try:
+                            s.conn.send(None)  # the errored worker goes; a fresh one takes its place
+                        except (OSError, BrokenPipeError):
+                            pass
+                        s.proc.join(10)
+                        slots.remove(s)
+                        s.conn.close()
+                        if queue:
+                            slots.append(spawn())
+                        continue
                     timed_out = (job.episode_timeout and s.current is not None
                                  and time.monotonic() - s.started > job.episode_timeout)
                     if timed_out:
@@ -211,15 +323,18 @@ class LocalBackend:
                 if s.proc.is_alive():
                     s.proc.kill()
                     s.proc.join(2)
+            services.stop()
 
 
-def make_backend(name: str, workers: int) -> Backend:
+def make_backend(name: str, workers: int, ray_address: str | None = None) -> Backend:
     if name == "local":
         return InProcessBackend() if workers == 0 else LocalBackend(workers)
     if name == "ray":
         try:
-            from vla_bench.ray_backend import RayBackend
+            import ray  # noqa: F401
         except ImportError as exc:
-            raise VlaBenchError(f"the ray backend is not available: {exc}. Install ray (`pip install ray`).") from exc
-        return RayBackend(workers)
+            raise VlaBenchError(f"the ray backend needs ray: pip install 'vla-bench[ray]' ({exc})") from None
+        from vla_bench.ray_backend import RayBackend
+
+        return RayBackend(max(1, workers), address=ray_address)
     raise VlaBenchError(f"unknown backend {name!r}; choose 'local' or 'ray'")

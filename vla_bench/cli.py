@@ -23,6 +23,15 @@ def _add_eval(sub) -> None:
     p.add_argument("--task", action="append", dest="tasks", help="restrict to this task (repeatable)")
     p.add_argument("--workers", type=int, default=1, help="worker processes (0 = run in this process)")
     p.add_argument("--backend", default="local", choices=["local", "ray"], help="where workers run")
+    p.add_argument("--ray-address", help="Ray cluster to join with --backend ray (auto, HOST:PORT; default: "
+                                         "start a local one)")
+    p.add_argument("--policy-workers", type=int, default=0,
+                   help="serve the policy from N processes that batch the requests of all env workers "
+                        "(0 = every env worker builds its own copy)")
+    p.add_argument("--max-batch", type=int, default=8, help="largest batch a policy service runs (default 8)")
+    p.add_argument("--max-wait-ms", type=float, default=5.0,
+                   help="longest a request waits for others to join its batch (default 5 ms)")
+    p.add_argument("--device", help="device for the policy's model (e.g. cuda, cuda:1); passed as its device option")
     p.add_argument("--run-name", help="run directory name (default: SUITE-SPLIT-POLICY)")
     p.add_argument("--results-dir", default="results", help="parent folder of run directories")
     p.add_argument("--label", help="name of this run's row in reports (default: the policy name)")
@@ -43,7 +52,9 @@ def _cmd_eval(args) -> int:
                      episodes=args.episodes, episodes_per_task=args.episodes_per_task, tasks=args.tasks,
                      workers=args.workers, backend=args.backend, run_name=args.run_name,
                      results_dir=args.results_dir, video=args.video, retry_errors=args.retry_errors,
-                     episode_timeout=args.episode_timeout, progress=not args.no_progress, label=args.label)
+                     episode_timeout=args.episode_timeout, progress=not args.no_progress, label=args.label,
+                     policy_workers=args.policy_workers, max_batch=args.max_batch, max_wait_ms=args.max_wait_ms,
+                     device=args.device, ray_address=args.ray_address)
     run_dir = evaluate(cfg)
     print(f"results: {run_dir}")
     if not args.no_report:
@@ -113,29 +124,50 @@ def _cmd_assets(args) -> int:
     from vla_bench import assets
 
     packs = assets.known_packs()
-    if args.action == "fetch":
-        if not args.name:
-            raise VlaBenchError(f"name the pack to fetch: one of {', '.join(sorted(packs))}")
-        assets.fetch(args.name)
+    if args.action in ("fetch", "manifest"):
+        if not args.name or args.name not in packs:
+            raise VlaBenchError(f"name the pack to {args.action}: one of {', '.join(sorted(packs))}")
+        if args.action == "fetch":
+            assets.fetch(args.name)
+        else:
+            path = assets.write_pack_manifest(packs[args.name])
+            print(f"{args.name}: wrote {len(json.loads(Path(path).read_text()))} checksums to {path}")
         return 0
+    if args.name and args.name not in packs:
+        raise VlaBenchError(f"unknown asset pack {args.name!r}; known: {', '.join(sorted(packs))}")
     roots = assets.candidate_roots()
     print("asset roots, in order: " + "; ".join(f"{label} = {root}" for label, root in roots))
+    failed = 0
     for name, pack in sorted(packs.items()):
         if args.name and name != args.name:
             continue
         try:
-            folder = assets.resolve(pack)
-            status = f"found at {folder}"
+            folders = assets.pack_folders(pack)
+            status = "found at " + ", ".join(str(f) for f in folders.values())
             if args.action == "verify":
-                n = len(assets.verify(pack, folder))
-                status += f", {n} checksums ok"
+                if pack.manifest:
+                    res = assets.check_pack(pack, folders)
+                    if res.bad:
+                        failed += 1
+                        print(f"{name}: FAILED: {len(res.bad)} of {res.files} files differ from {pack.manifest}:")
+                        for p, why in res.bad:
+                            print(f"  {p}: {why}")
+                        print(f"  fix: {pack.fix or f'vla-bench assets fetch {name}'}")
+                        continue
+                    status += f", {res.files} files ok (digest {res.digest[:12]})"
+                    if res.unpinned_differ:
+                        status += (f"; {len(res.unpinned_differ)} unpinned file(s) differ from the shared "
+                                   f"stand-ins: {', '.join(res.unpinned_differ)}")
+                else:
+                    status += f", {len(assets.verify(pack, folders[''] if '' in folders else folders))} checksums ok"
         except VlaBenchError as exc:
-            status = "MISSING" if args.action != "verify" else f"FAILED: {exc}"
             if args.action == "verify":
-                print(f"{name}: {status}")
-                return 1
+                failed += 1
+                print(f"{name}: FAILED: {exc}")
+                continue
+            status = "MISSING"
         print(f"{name}: {status}")
-    return 0
+    return 1 if failed else 0
 
 
 def _add_serve(sub) -> None:
@@ -175,7 +207,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--episodes", action="store_true", help="print every episode spec of the split")
     p.add_argument("--json", action="store_true")
     p = sub.add_parser("assets", help="where assets resolve from; fetch or verify them")
-    p.add_argument("action", nargs="?", choices=["show", "fetch", "verify"], default="show")
+    p.add_argument("action", nargs="?", choices=["show", "fetch", "verify", "manifest"], default="show",
+                   help="show: where packs resolve; verify: check every file against the committed manifest; "
+                        "fetch NAME: download; manifest NAME: rewrite NAME's manifest from the files here "
+                        "(maintainers, after an intended change of the pinned files)")
     p.add_argument("name", nargs="?")
     _add_serve(sub)
     return parser

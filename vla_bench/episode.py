@@ -5,6 +5,7 @@ run. ``run_episode`` never raises for policy or simulator errors: they become ``
 """
 from __future__ import annotations
 
+import os
 import time
 import traceback
 from dataclasses import dataclass
@@ -35,6 +36,11 @@ class Job:
     image_size: int | None = None
     max_attempts: int = 2
     episode_timeout: float | None = None
+    # Served policy: env workers talk to these service sockets (worker i to service i mod n).
+    service_addresses: tuple[str, ...] = ()
+    service_authkey: bytes = b""
+    max_batch: int = 8
+    max_wait_ms: float = 5.0
 
 
 class EpisodeObserver(Protocol):
@@ -102,7 +108,7 @@ def run_episode(env, policy, spec: EpisodeSpec, job: Job, attempt: int = 1,
     session = None
     try:
         obs = env.reset(spec)
-        session = Session.start(spec, action_spec)
+        session = Session.start(spec, action_spec, prefix=f"{os.getpid()}:")
         policy.reset(session)
         for o in observers:
             o.start(spec, obs)
@@ -156,10 +162,16 @@ def retryable(result: EpisodeResult, max_attempts: int) -> bool:
 class Worker:
     """One process's suite, env and policy. Policy first: it decides cameras and privileged access."""
 
-    def __init__(self, job: Job):
+    def __init__(self, job: Job, index: int = 0):
         self.job = job
         self.suite = registry.make_suite(job.suite, **job.suite_options)
-        self.policy = as_policy(registry.make_policy(job.policy, **job.policy_options), job.policy)
+        if job.service_addresses:
+            from vla_bench.service import ServedPolicy
+
+            address = job.service_addresses[index % len(job.service_addresses)]
+            self.policy = ServedPolicy(address, job.service_authkey)
+        else:
+            self.policy = as_policy(registry.make_policy(job.policy, **job.policy_options), job.policy)
         cameras = self.policy.cameras
         if job.video_dir and cameras == ():
             cameras = None  # a video needs pixels even when the policy does not

@@ -7,6 +7,8 @@ episode, whatever backend ran it.
 """
 from __future__ import annotations
 
+import os
+import tempfile
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Iterable
@@ -37,6 +39,17 @@ class EvalConfig:
     episode_timeout: float | None = None
     progress: bool = True
     label: str | None = None
+    policy_workers: int = 0      # 0: every env worker builds its own policy; N: N policy services
+    max_batch: int = 8
+    max_wait_ms: float = 5.0
+    device: str | None = None    # passed to the policy as its ``device`` option
+    ray_address: str | None = None
+
+    def __post_init__(self) -> None:
+        if self.policy_workers < 0:
+            raise VlaBenchError(f"--policy-workers must be >= 0, got {self.policy_workers}")
+        if self.device is not None:
+            self.policy_options = {**self.policy_options, "device": self.device}
 
 
 def select_episodes(suite, split: str, episodes: int | None = None, episodes_per_task: int | None = None,
@@ -95,32 +108,71 @@ def evaluate(cfg: EvalConfig, backend: Backend | None = None) -> Path:
 
     suite, split, episodes, protocol, manifest, run_dir = prepare(cfg)
     store = RunStore.open(run_dir, manifest)
+    sockets = tempfile.TemporaryDirectory(prefix="vla-bench-") if cfg.policy_workers else None
     try:
         job = Job(suite=cfg.suite, suite_options=cfg.suite_options, policy=cfg.policy,
                   policy_options=cfg.policy_options,
                   reset_policy_each_subtask=protocol.reset_policy_each_subtask,
                   video_dir=str(run_dir / "videos") if cfg.video else None,
-                  video_fps=protocol.control_hz, episode_timeout=cfg.episode_timeout)
-        done = {}
-        for r in final_results(store.records()):
+                  video_fps=protocol.control_hz, episode_timeout=cfg.episode_timeout,
+                  service_addresses=tuple(os.path.join(sockets.name, f"policy{i}.sock")
+                                          for i in range(cfg.policy_workers)) if sockets else (),
+                  service_authkey=os.urandom(16) if sockets else b"",
+                  max_batch=cfg.max_batch, max_wait_ms=cfg.max_wait_ms)
+        records = store.records()
+        done, attempts = {}, {}
+        for r in records:
+            attempts[r.episode_id] = max(attempts.get(r.episode_id, 0), r.attempt) + 1
+        for r in final_results(records):
             if r.error is None or not (cfg.retry_errors or retryable(r, job.max_attempts)):
                 done[r.episode_id] = r
         todo = [e for e in episodes if e.episode_id not in done]
         progress = _Progress(len(episodes), len(episodes) - len(todo),
                              [done[e.episode_id] for e in episodes if e.episode_id in done], cfg.progress,
                              suite.name)
-        backend = backend or make_backend(cfg.backend, cfg.workers)
+        backend = backend or make_backend(cfg.backend, cfg.workers, cfg.ray_address)
+        guard = _SameFailureGuard()
 
         def on_result(result: EpisodeResult) -> None:
             store.append(result)
-            progress.update(result, final=not retryable(result, job.max_attempts))
+            final = not retryable(result, job.max_attempts)
+            progress.update(result, final=final)
+            if final:
+                guard.check(result)
 
         if todo:
-            backend.run(job, todo, on_result, store.record_policy)
+            backend.run(job, todo, on_result, store.record_policy, attempts)
         progress.close()
     finally:
         store.close()
+        if sockets is not None:
+            sockets.cleanup()
     return run_dir
+
+
+class _SameFailureGuard:
+    """Stops a run whose first episodes all fail the same way (a policy that cannot work: a wrong class, a
+    broken checkpoint), instead of spending hours recording the same error for every episode."""
+
+    FIRST = 3
+
+    def __init__(self) -> None:
+        self.seen: list[EpisodeResult] = []
+
+    def check(self, result: EpisodeResult) -> None:
+        if len(self.seen) >= self.FIRST:
+            return
+        self.seen.append(result)
+        if len(self.seen) < self.FIRST or any(r.error is None for r in self.seen):
+            return
+        kinds = {r.metrics.get("error_kind") for r in self.seen}
+        keys = {(r.error.split(":", 1)[0], r.error.rsplit("(at ", 1)[-1] if "(at " in r.error else "")
+                for r in self.seen}
+        if len(keys) == 1 and not kinds & {"crash", "service"}:
+            raise VlaBenchError(
+                f"stopping: the first {self.FIRST} episodes all failed the same way, so the policy cannot "
+                f"run here:\n  {self.seen[-1].error}\nFinished episodes are saved; fix the policy and rerun "
+                "the same command (add --retry-errors to rerun these).")
 
 
 class _Progress:

@@ -13,7 +13,7 @@ import time
 
 import numpy as np
 
-from vla_bench.policy import BasePolicy
+from vla_bench.policy import BasePolicy, SessionPolicy
 from vla_bench.suite import EnvConfig, EpisodeEnv, ReportLayout, Suite, check_split, default_layout
 from vla_bench.types import (
     ActionError, ActionSpec, Configurable, EpisodeSpec, EvalProtocol, Observation, StepResult, SubtaskResult,
@@ -270,3 +270,39 @@ def _check_obs(obs: Observation) -> None:
     assert isinstance(obs.instruction, str)
     for k, v in obs.state.items():
         assert isinstance(v, np.ndarray), f"state[{k!r}] must be an array"
+
+
+class BatchingToyExpert(SessionPolicy):
+    """ToyExpert as a session-native, batched policy: each ``act_batch`` costs ``base_ms + per_item_ms * B``
+    (sleeping), appends its batch size to ``log`` (a file) and, with ``crash_on``, kills its own process the
+    first time it sees that episode index (``once_dir`` holds the marker)."""
+
+    name = "toy-batching"
+    privileged = True
+    cameras = ()
+
+    def __init__(self, base_ms: float = 0.0, per_item_ms: float = 0.0, log: str | None = None,
+                 crash_on: int | None = None, once_dir: str | None = None):
+        self.base_ms, self.per_item_ms, self.log = base_ms, per_item_ms, log
+        self.crash_on, self.once_dir = crash_on, once_dir
+
+    def reset(self, session) -> None:
+        session.state["calls"] = 0
+
+    def act_batch(self, sessions, observations):
+        if self.base_ms or self.per_item_ms:
+            time.sleep((self.base_ms + self.per_item_ms * len(sessions)) / 1000.0)
+        if self.log:
+            with open(self.log, "a") as f:
+                f.write(f"{len(sessions)}\n")
+        out = []
+        for s, obs in zip(sessions, observations):
+            if self.crash_on is not None and s.episode.index == self.crash_on:
+                marker = os.path.join(self.once_dir or ".", f"crashed{s.episode.index}")
+                if not os.path.exists(marker):
+                    open(marker, "w").close()
+                    os._exit(5)
+            s.state["calls"] = s.state.get("calls", 0) + 1
+            d = obs.privileged["goal"] - obs.privileged["xy"]
+            out.append(np.concatenate([np.clip(d / 0.25, -1, 1), [1.0]]))
+        return out
