@@ -7,7 +7,7 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from vla_bench.assets import ArchivePart, AssetPack, register_pack, resolve, verify
+from vla_bench.assets import ArchivePart, AssetPack, protocol_digest, register_pack, resolve, verify
 
 CALVIN_ENV_COMMIT = "797142c588c21e76717268b7b430958dbd13bf48"
 CALVIN_COMMIT = "fa03f01f19c65920e18cf37398a9ce859274af76"
@@ -36,10 +36,17 @@ REQUIRED = tuple(sorted(set(CHECKSUMS) | {
     "LICENSE.calvin", "LICENSE.calvin_env",
 }))
 
+# Every file of the pack (229): regenerate with `vla-bench assets manifest calvin` after an intended change.
+MANIFEST = str(Path(__file__).with_name("calvin.manifest.json"))
+
 PACK = AssetPack(
     name="calvin",
     required=REQUIRED,
     checksums=CHECKSUMS,
+    manifest=MANIFEST,
+    fix="re-fetch the pinned upstream files with `vla-bench assets fetch calvin` (into the user cache; unset "
+        "VLA_BENCH_ASSETS or point it elsewhere to use them), or restore the file from "
+        f"github.com/mees/calvin_env @{CALVIN_ENV_COMMIT[:7]}",
     parts=(
         ArchivePart(
             url=f"https://github.com/mees/calvin_env/archive/{CALVIN_ENV_COMMIT}.tar.gz",
@@ -66,5 +73,12 @@ def calvin_root() -> Path:
 
 
 def checksums() -> dict[str, str]:
-    """Verified {relative path: sha256} of the pinned files (raises on a mismatch)."""
+    """Verified {relative path: sha256} of the key files (raises on a mismatch)."""
     return verify(PACK, calvin_root())
+
+
+def protocol_checksums() -> dict[str, str]:
+    """What the protocol records: the key files' checksums and ``calvin/manifest``, the digest of all 229
+    files, each checked against the committed manifest (a VlaBenchError naming any file that differs)."""
+    root = calvin_root()
+    return {**protocol_digest(PACK), **verify(PACK, root)}

@@ -25,6 +25,7 @@ CALVIN_REPORT = ReportLayout(
         Table("calvin_per_subtask", "CALVIN: success per subtask", kind="per_subtask", split_column="Task"),
     ),
     split_titles=P.SPLIT_TITLES, reference_csv="calvin.csv", reference_split="split", chain_length=P.CHAIN_LENGTH,
+    plots=("rates", "chain_length", "breakdown"), plot_reference=("UD-VLA",),
 )
 
 
@@ -91,7 +92,7 @@ class CalvinSuite(Configurable):
         split = check_split(self, split)
         sha = sequences.SEQUENCES_SHA256 if self.num_sequences == sequences.NUM_SEQUENCES else None
         return P.make_protocol(split, self.options(), list(sequences.TASK_ORDER), sequences.VERSION, sha,
-                               assets.checksums())
+                               assets.protocol_checksums())
 
     def make_env(self, config: EnvConfig = EnvConfig()):
         from vla_bench.suites.calvin.env import CalvinEpisodeEnv  # imports PyBullet

@@ -4,7 +4,7 @@ from __future__ import annotations
 import os
 from pathlib import Path
 
-from vla_bench.assets import AssetPack, register_pack, resolve, sha256_file
+from vla_bench.assets import AssetPack, register_pack, resolve, sha256_file, verify_pack
 from vla_bench.types import VlaBenchError
 
 BRIDGE = "data/tasks/bridge_v2_real2sim_dataset"
@@ -24,9 +24,24 @@ KEY_FILES = (
     f"{BRIDGE}/stages/bridge_table_1_v2.glb",
 )
 
+# The three files that are generated stand-ins in the shared development assets (see its README):
+# the two stages are ~1 kB slabs (upstream: scanned meshes of many MB); the eggplant visual is a copy of its collision.
+_STANDIN_SHA256 = {
+    f"{BRIDGE}/stages/bridge_table_1_v1.glb": "78decc40743b91984623ab191d9dfbb5c762bdec8ac4137e850a751dfd06825a",
+    f"{BRIDGE}/stages/bridge_table_1_v2.glb": "a6e55874de63bb35a3af12392d10f87ead69823d68f12053945af8f1d88a0da4",
+    f"{BRIDGE}/custom/models/eggplant/textured.obj": "6e14211550ea50e24aa81e5320698e123b3058ef9e5f8f38a0fd75fb326b4bd7",
+}
+
 MANISKILL_PACK = AssetPack(
     name="maniskill",
     required=KEY_FILES + tuple(f"{BRIDGE}/custom/models/{m}/collision.obj" for m in _MODELS),
+    # Every file as present in the shared tree (stand-ins included); regenerate with
+    # `vla-bench assets manifest maniskill`. The stand-ins are unpinned: upstream files there are accepted
+    # (their checksums then change the digest), and standin_files() still flags the stand-ins.
+    manifest=str(Path(__file__).with_name("maniskill.manifest.json")),
+    unpinned=tuple(_STANDIN_SHA256),
+    fix="re-download the assets with ManiSkill's downloader (see `vla-bench assets show maniskill`: "
+        "widowx250s and bridge_v2_real2sim) into <root>/maniskill",
     note=(
         "The simpler suite reads ManiSkill's `widowx250s` and `bridge_v2_real2sim` assets from <root>/maniskill/data. "
         "With network access, fetch them with ManiSkill's own downloader: "
@@ -37,13 +52,6 @@ MANISKILL_PACK = AssetPack(
 )
 register_pack(MANISKILL_PACK)
 
-# The three files that are generated stand-ins in the shared development assets (see its README):
-# the two stages are ~1 kB slabs (upstream: scanned meshes of many MB); the eggplant visual is a copy of its collision.
-_STANDIN_SHA256 = {
-    f"{BRIDGE}/stages/bridge_table_1_v1.glb": "78decc40743b91984623ab191d9dfbb5c762bdec8ac4137e850a751dfd06825a",
-    f"{BRIDGE}/stages/bridge_table_1_v2.glb": "a6e55874de63bb35a3af12392d10f87ead69823d68f12053945af8f1d88a0da4",
-    f"{BRIDGE}/custom/models/eggplant/textured.obj": "6e14211550ea50e24aa81e5320698e123b3058ef9e5f8f38a0fd75fb326b4bd7",
-}
 _STAGE_MIN_BYTES = 64 * 1024
 
 
@@ -74,6 +82,13 @@ def standin_files(folder: Path) -> list[str]:
 
 def key_checksums(folder: Path) -> dict[str, str]:
     return {rel: sha256(folder / rel) for rel in KEY_FILES if (folder / rel).exists()}
+
+
+def protocol_checksums(folder: Path) -> dict[str, str]:
+    """The key files' checksums and ``maniskill/manifest``, the digest of every file of the pack, each
+    checked against the committed manifest (a VlaBenchError naming any file that differs)."""
+    res = verify_pack(MANISKILL_PACK, {"": folder})
+    return {**key_checksums(folder), f"{MANISKILL_PACK.name}/manifest": res.digest}
 
 
 def use_asset_dir() -> Path:

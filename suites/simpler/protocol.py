@@ -44,7 +44,7 @@ def deviations(eggplant_full_layouts: bool, success_mode: str, max_steps: int | 
 
 def asset_state() -> tuple[dict[str, str], list[str], list[str]]:
     """(checksums of the key files, deviations, warnings) for the assets that resolve here."""
-    from vla_bench.suites.simpler.assets import key_checksums, maniskill_dir, standin_files
+    from vla_bench.suites.simpler.assets import maniskill_dir, protocol_checksums, standin_files
     from vla_bench.types import VlaBenchError
 
     try:
@@ -53,10 +53,10 @@ def asset_state() -> tuple[dict[str, str], list[str], list[str]]:
         return {}, ["assets not found when the protocol was built (stand-ins could not be checked)"], []
     standins = standin_files(folder)
     if not standins:
-        return key_checksums(folder), [], []
+        return protocol_checksums(folder), [], []
     dev = ("stand-in assets (not the upstream files; not official SimplerEnv numbers): "
            + ", ".join(s.rsplit("bridge_v2_real2sim_dataset/", 1)[-1] for s in standins))
-    return key_checksums(folder), [dev], [STANDIN_WARNING]
+    return protocol_checksums(folder), [dev], [STANDIN_WARNING]
 
 
 def make_protocol(split: str, success_mode: str, step_limits: dict[str, int], episodes_per_task: dict[str, int],
