@@ -1,14 +1,26 @@
-"""Decoding speed of AR, Jacobi, ID and JD3P on one small Emu3 model and one UD-VLA layout (CPU).
+"""Equal-work decoding benchmark for UD-VLA: AR, Jacobi, ID and JD3P on one model and the CALVIN layout.
 
-Generated block (the same for every decoder): the future-image window (both views, BOI/EOI pre-filled)
-plus the action window (BOA pre-filled, then slots up to EOA), L positions; the prefix (BOS, text, current
-image) is prefilled once into the KV cache by every cached decoder and is not counted. Speed = L / wall
-time of one call (prefix prefill included; no VQ, prompt building or FAST decode), mean over calls. AR and
-Jacobi fill the whole block (EOA stopping off), so every decoder produces the same L positions.
-Peak memory = rise of the process's peak RSS during the call (VmHWM reset through clear_refs).
-Prints a markdown table. Weights are random: Jacobi's convergence on a trained model is not shown.
+Every decoder produces the same output: the future image (both views, 747 positions, BOI/EOI pre-filled) and
+the action chunk up to EOA. With random weights nothing emits EOA where a trained model would, so AR and
+Jacobi are made to emit it after ``--actions`` action tokens (36: the mean FAST length of a CALVIN chunk),
+as the paper counts AR (generated tokens, EOA included); the forward that predicts EOA still runs. Jacobi
+iterates every block to its fixed point (so its output is the greedy AR output). JD3P and ID always
+process the whole 817-position window; their forwards are counted as they run.
 
-    python benchmarks/bench_decoding.py [--layout calvin-small|tiny] [--calls 2] [--threads 1] [--extra-steps 8]
+Per decoder: sequential forwards per call (the prefix prefill included for cached decoders), median seconds
+per call over ``--calls`` calls (``--warmup`` untimed calls first), tokens/s as the paper counts them (JD3P
+and ID: 817 positions; AR, Jacobi: tokens up to and including EOA) and at equal work (the common output,
+785 positions, for every decoder), the ratio of AR's forwards to the decoder's and of AR's wall time to the
+decoder's, and peak memory (CUDA: torch's peak allocation during the call; CPU: rise of the process's peak
+RSS during the call, which shows only what exceeds the earlier rows' peak).
+Rows: batch 1 for every decoder and a sweep over JD3P's T; batch B (``--batch``) for JD3P, whose batched
+decoder runs one forward per step for B observations (tokens/s counts all B; "AR time" for B observations
+is B sequential AR calls: AR/Jacobi have no batched form here). The batched released loop (no cache) runs on
+CUDA, on CPU only with ``--released-batch``. ``--threads`` repeats the table per CPU thread count.
+
+    python benchmarks/bench_decoding.py                               # CPU, small model, a few minutes
+    python benchmarks/bench_decoding.py --device cuda --size released  # GPU: Emu3 8B shape, random bf16 weights
+    # a shorter GPU run (about 4 minutes on an H100): --calls 2 --skip jacobi --sweep 16,72
 """
 from __future__ import annotations
 
@@ -18,11 +30,13 @@ import time
 
 import torch
 
-from vla_bench.adapters.udvla.backbone import Backbone, build_lm, tiny_config
-from vla_bench.adapters.udvla.context import PrefixContext
+from vla_bench.adapters.udvla.backbone import Backbone, build_lm, random_lm, text_config, tiny_config
+from vla_bench.adapters.udvla.context import BatchContext, PrefixContext
 from vla_bench.adapters.udvla.decoders import ar_decode, id_decode, jacobi_decode
-from vla_bench.adapters.udvla.jd3p import jd3p_decode
-from vla_bench.adapters.udvla.layout import ByteTextTokenizer, TokenLayout, tiny_layout
+from vla_bench.adapters.udvla.jd3p import jd3p_decode, jd3p_decode_batch
+from vla_bench.adapters.udvla.layout import ByteTextTokenizer, TokenLayout, calvin_layout
+
+PAPER = "Paper (8B, H100): AR 50.2, Jacobi 101.6, ID 144.4, JD3P 219.3 tokens/s (1.0x / 2.0x / 2.9x / 4.3x)."
 
 
 def _rss_kb(field: str) -> int:
@@ -33,7 +47,11 @@ def _rss_kb(field: str) -> int:
     return 0
 
 
-def _reset_peak() -> None:
+def _reset_peak(device: str) -> None:
+    if device.startswith("cuda"):
+        torch.cuda.synchronize()
+        torch.cuda.reset_peak_memory_stats()
+        return
     try:
         with open("/proc/self/clear_refs", "w") as f:
             f.write("5")
@@ -41,107 +59,175 @@ def _reset_peak() -> None:
         pass
 
 
-def _block_layout(lay: TokenLayout, window: torch.Tensor) -> str:
-    views = " + ".join(f"{name} {lay.view_len(h, w)}" for name, h, w in lay.views)
-    n_img = sum(lay.view_len(h, w) for _, h, w in lay.views)
-    n_gen = int((window == lay.MASK).sum())
-    return (f"future image {views} = {n_img} + action window {lay.action_len} = {len(window)} positions "
-            f"({n_gen} generated, {len(window) - n_gen} pre-filled BOI/EOI/BOA)")
+def _peak_mb(device: str, base_kb: int) -> float:
+    if device.startswith("cuda"):
+        return torch.cuda.max_memory_allocated() / 2**20
+    return max(0, _rss_kb("VmHWM") - base_kb) / 1024
 
 
-def _measure(bb, prefix, rule, cache, fn, calls):
-    speeds, secs, fws, peaks, prefills = [], [], [], [], []
-    for i in range(calls + 1):  # the first call is a warm-up, not counted
+def _sync(device: str) -> None:
+    if device.startswith("cuda"):
+        torch.cuda.synchronize()
+
+
+def build(size: str, device: str, dtype: torch.dtype, hidden: int, layers: int):
+    if size == "released":  # the real Emu3 8B shape and UD-VLA vocabulary, random weights
+        lay = calvin_layout()
+        return Backbone(random_lm(text_config(lay), device=device, dtype=dtype), lay)
+    lay = TokenLayout(base=2304, codebook=4096, fast_vocab=2048)  # CALVIN grids (L = 817), small vocabulary
+    cfg = tiny_config(lay, hidden_size=hidden, layers=layers, heads=4, kv_heads=2, intermediate_size=2 * hidden,
+                      max_position_embeddings=4096)
+    return Backbone(build_lm(cfg, seed=0, device=device, dtype=dtype), lay)
+
+
+def prefixes(lay: TokenLayout, n: int) -> list[torch.Tensor]:
+    texts = ["open the drawer and push the blue block", "lift the red block", "turn on the light bulb",
+             "push the sliding door to the left", "rotate the pink block right", "close the drawer",
+             "stack the blocks", "move the slider to the right"]
+    out = []
+    for i in range(n):
+        text = ByteTextTokenizer().encode(texts[i % len(texts)], max_len=lay.text_len)
+        cur = [[(7 * j + 3 * i + v) % lay.codebook for j in range(h * w)] for v, (_, h, w) in enumerate(lay.views)]
+        out.append(torch.tensor(lay.prefix(text, cur)))
+    return out
+
+
+def measure(fn, calls: int, device: str, warmup: int = 0):
+    """fn() -> (n_forwards, n_paper_tokens). Returns medians: seconds, forwards, paper tokens; peak MB."""
+    for _ in range(warmup):
+        fn()
+    secs, fws, toks, peaks = [], [], [], []
+    for _ in range(calls):
         base = _rss_kb("VmRSS")
-        _reset_peak()
+        _reset_peak(device)
         t0 = time.perf_counter()
-        ctx = PrefixContext(bb, prefix, rule, use_cache=cache)
-        t1 = time.perf_counter()
-        res = fn(ctx)
-        dt = time.perf_counter() - t0  # includes the prefix prefill
-        if i == 0:
-            continue
-        peaks.append(max(0, _rss_kb("VmHWM") - base) / 1024)
-        speeds.append(len(res.window) / dt)
-        secs.append(dt)
-        prefills.append(t1 - t0)
-        fws.append(ctx.forwards + (1 if cache else 0))
-    return statistics.mean(fws), statistics.mean(secs), statistics.mean(speeds), max(peaks), statistics.mean(prefills)
+        fw, tok = fn()
+        _sync(device)
+        secs.append(time.perf_counter() - t0)
+        fws.append(fw)
+        toks.append(tok)
+        peaks.append(_peak_mb(device, base))
+    return statistics.median(secs), statistics.median(fws), statistics.median(toks), max(peaks)
 
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--layout", default="calvin-small", choices=["calvin-small", "tiny"])
-    ap.add_argument("--calls", type=int, default=2)
-    ap.add_argument("--threads", type=int, default=1)
-    ap.add_argument("--steps", type=int, default=72, help="JD3P steps (released CALVIN: 72)")
-    ap.add_argument("--extra-steps", default="", help="comma list of further JD3P step counts (cached rows)")
+    ap.add_argument("--size", default="tiny", choices=["tiny", "released"],
+                    help="tiny: 2 layers x 64 hidden on the CALVIN grids; released: Emu3 8B shape")
+    ap.add_argument("--device", default="cpu")
+    ap.add_argument("--dtype", default=None, help="float32 (CPU default) or bfloat16 (CUDA default)")
+    ap.add_argument("--calls", type=int, default=3, help="timed calls per row (median)")
+    ap.add_argument("--warmup", type=int, default=0, help="untimed calls per row before the timed ones")
+    ap.add_argument("--threads", default="1,2", help="comma list of CPU thread counts")
+    ap.add_argument("--batch", type=int, default=8, help="batch size of the batched JD3P rows (0: none)")
+    ap.add_argument("--sweep", default="8,16,32,72", help="JD3P step counts T (prefix-cached rows)")
+    ap.add_argument("--steps", type=int, default=72, help="JD3P released-loop steps (CALVIN: 72)")
+    ap.add_argument("--id-steps", default="64+28", help="ID image+action steps (CALVIN: 64+28)")
+    ap.add_argument("--actions", type=int, default=36, help="action tokens before AR/Jacobi emit EOA")
+    ap.add_argument("--released-batch", action="store_true", help="the batched released loop on CPU too")
+    ap.add_argument("--jacobi-block", type=int, default=64)
     ap.add_argument("--hidden", type=int, default=64)
     ap.add_argument("--layers", type=int, default=2)
+    ap.add_argument("--skip", default="", help="comma list of rows to skip: ar, jacobi, id, sweep, released, batch")
     args = ap.parse_args()
-    torch.set_num_threads(args.threads)
+    cuda = args.device.startswith("cuda")
+    dtype = {"float32": torch.float32, "bfloat16": torch.bfloat16, "float16": torch.float16}[
+        args.dtype or ("bfloat16" if cuda else "float32")]
+    skip = {s.strip() for s in args.skip.split(",") if s.strip()}
+    threads = [int(t) for t in args.threads.split(",")] if not cuda else [torch.get_num_threads()]
+    sweep = [int(t) for t in args.sweep.split(",") if t.strip()]
+    id_img, id_act = (int(x) for x in args.id_steps.split("+"))
 
-    if args.layout == "calvin-small":  # CALVIN grids and window (L = 817), scaled-down vocabulary
-        lay = TokenLayout(base=2304, codebook=4096, fast_vocab=2048)
-    else:
-        lay = tiny_layout()
-    cfg = tiny_config(lay, hidden_size=args.hidden, layers=args.layers, heads=4, kv_heads=2,
-                      intermediate_size=2 * args.hidden, max_position_embeddings=4096)
-    bb = Backbone(build_lm(cfg, seed=0), lay)
-    text = ByteTextTokenizer().encode("open the drawer and push the blue block", max_len=lay.text_len)
-    cur = [[(7 * i + v) % lay.codebook for i in range(h * w)] for v, (_, h, w) in enumerate(lay.views)]
-    prefix = torch.tensor(lay.prefix(text, cur))
+    t0 = time.perf_counter()
+    bb = build(args.size, args.device, dtype, args.hidden, args.layers)
+    build_s = time.perf_counter() - t0
+    lay = bb.layout
+    pre = prefixes(lay, max(1, args.batch))
     window = torch.tensor(lay.masked_frame() + lay.masked_action_window())
     L = len(window)
-    id_img, id_act = max(1, round(args.steps * 64 / 72)), max(1, round(args.steps * 28 / 72))
-
-    def jd3p(steps, variant="paper"):
-        return lambda c: jd3p_decode(c, window, steps=steps, variant=variant)
-
-    runs = {
-        "AR (KV cache, greedy)": ("causal", True, lambda c: ar_decode(c, window, stop_at_eoa=False)),
-        "Jacobi (block 64, max 8 iters)": ("causal", True,
-                                           lambda c: jacobi_decode(c, window, block=64, max_iter=8, stop_at_eoa=False)),
-        f"ID ({id_img}+{id_act} steps, prefix KV cache)": (
-            "token_level", True, lambda c: id_decode(c, window, image_steps=id_img, action_steps=id_act)),
-        f"JD3P ({args.steps} steps, prefix KV cache)": ("token_level", True, jd3p(args.steps)),
-        f"JD3P ({args.steps} steps, no cache)": ("token_level", False, jd3p(args.steps)),
-        f"JD3P released loop ({args.steps} steps, no cache)": ("released", False, jd3p(args.steps, "released")),
-    }
-    for t in (int(x) for x in args.extra_steps.split(",") if x.strip()):
-        runs[f"JD3P ({t} steps, prefix KV cache)"] = ("token_level", True, jd3p(t))
-    rows, prefill = [], []
-    with torch.no_grad():
-        for name, (rule, cache, fn) in runs.items():
-            fw, s, v, peak, pf = _measure(bb, prefix, rule, cache, fn, args.calls)
-            rows.append((name, rule, fw, s, v, peak, pf))
-            if cache:
-                prefill.append(pf)
-
-    ar_speed, ar_fw, ar_s = rows[0][4], rows[0][2], rows[0][3]
+    boa = int((window == lay.BOA).nonzero()[0])
+    eoa_at = args.actions + 1  # EOA's action slot (slot 1 follows BOA)
+    equal = boa + eoa_at + 1  # the common output: image window, BOA, actions, EOA
     n_params = sum(p.numel() for p in bb.lm.parameters())
-    print(f"UD-VLA decoding on CPU ({args.threads} thread(s)), layout {args.layout}: Emu3 text model "
-          f"{args.layers} layers x {args.hidden} hidden ({n_params / 1e6:.1f} M params, random weights, float32), "
-          f"vocab {lay.vocab_size}, {args.calls} timed call(s) each after a warm-up.")
-    print(f"Generated block, every decoder: {_block_layout(lay, window)}. Prefix (BOS + text + current image) "
-          f"{len(prefix)} tokens, prefilled once per call in {1e3 * statistics.mean(prefill):.0f} ms by the cached "
-          f"decoders (included in s/call, not counted as generated).\n")
-    print("| decoder | mask | sequential forwards / call | ms / forward | s / call | generated tokens/s | vs AR "
-          "| peak RSS rise (MB) |")
-    print("|---|---|---:|---:|---:|---:|---:|---:|")
-    for name, rule, fw, s, v, peak, _ in rows:
-        print(f"| {name} | {rule} | {fw:.0f} | {1e3 * s / fw:.1f} | {s:.2f} | {v:.1f} | {v / ar_speed:.1f}x | {peak:.0f} |")
-    jd, pf = rows[3], rows[3][6]
-    n_steps = jd[2] - 1  # the paper schedule reveals a share of the remaining masks: it may end before T
-    ar_step = (ar_s - rows[0][6]) / (ar_fw - 1)
-    jd_step = (jd[3] - pf) / n_steps
-    budget = (ar_s / 4.3 - pf) / n_steps
-    print(f"\nAR: {1e3 * ar_step:.2f} ms per 1-token step. JD3P (T={args.steps}, {n_steps:.0f} steps run): "
-          f"{1e3 * jd_step:.1f} ms per step ({L}-token block over {len(prefix) + L} keys, logits on the masked "
-          f"positions) = {jd_step / ar_step:.1f}x an AR step. 4.3x with {n_steps:.0f} steps needs <= "
-          f"{1e3 * budget:.1f} ms per step ({budget / ar_step:.1f}x an AR step); at the measured step cost it "
-          f"needs <= {max(0.0, (ar_s / 4.3 - pf) / jd_step):.1f} steps.")
-    print("Paper (8B, H100): AR 50.2, Jacobi 101.6, ID 144.4, JD3P 219.3 tokens/s (1.0x / 2.0x / 2.9x / 4.3x).")
+    weights_mb = sum(p.numel() * p.element_size() for p in bb.lm.parameters()) / 2**20
+
+    def ar():
+        r = ar_decode(PrefixContext(bb, pre[0], "causal", use_cache=True), window, eoa_at=eoa_at)
+        return r.forwards + 1, r.positions
+
+    def jacobi():
+        r = jacobi_decode(PrefixContext(bb, pre[0], "causal", use_cache=True), window, block=args.jacobi_block,
+                          max_iter=None, eoa_at=eoa_at)
+        return r.forwards + 1, r.positions
+
+    def idd():
+        r = id_decode(PrefixContext(bb, pre[0], "token_level", use_cache=True), window, image_steps=id_img,
+                      action_steps=id_act)
+        return r.forwards + 1, L
+
+    def jd3p(T, rule="token_level", cache=True, variant="paper"):
+        def run():
+            r = jd3p_decode(PrefixContext(bb, pre[0], rule, use_cache=cache), window, steps=T, variant=variant)
+            return r.forwards + (1 if cache else 0), L
+        return run
+
+    def jd3p_batch(T, B, rule="token_level", cache=True, variant="paper"):
+        def run():
+            ctx = BatchContext(bb, pre[:B], rule, use_cache=cache)
+            jd3p_decode_batch(ctx, [window] * B, steps=T, variant=variant)
+            return ctx.forwards + (1 if cache else 0), L * B
+        return run
+
+    rows = []
+    if "ar" not in skip:
+        rows.append((f"AR (KV cache, greedy, EOA after {args.actions} actions)", "causal", 1, ar))
+    if "jacobi" not in skip:
+        rows.append((f"Jacobi (block {args.jacobi_block}, to fixed point, EOA after {args.actions} actions)",
+                     "causal", 1, jacobi))
+    if "id" not in skip:
+        rows.append((f"ID ({id_img}+{id_act} steps, prefix KV cache)", "token_level", 1, idd))
+    if "sweep" not in skip:
+        for T in sweep:
+            rows.append((f"JD3P (T={T}, prefix KV cache)", "token_level", 1, jd3p(T)))
+    if "released" not in skip:
+        rows.append((f"JD3P released loop (T={args.steps}, no cache)", "released", 1,
+                     jd3p(args.steps, "released", False, "released")))
+    if args.batch > 1 and "batch" not in skip:
+        rows.append((f"JD3P (T={args.steps}, prefix KV cache), batch {args.batch}", "token_level", args.batch,
+                     jd3p_batch(args.steps, args.batch)))
+        if (cuda or args.released_batch) and "released" not in skip:
+            rows.append((f"JD3P released loop (T={args.steps}, no cache), batch {args.batch}", "released",
+                         args.batch, jd3p_batch(args.steps, args.batch, "released", False, "released")))
+
+    where = torch.cuda.get_device_name() if cuda else "CPU"
+    print(f"UD-VLA decoding on {where}, size {args.size}: Emu3 text model {bb.lm.config.num_hidden_layers} layers x "
+          f"{bb.lm.config.hidden_size} hidden ({n_params / 1e6:.1f} M params, {weights_mb:.0f} MB, random weights, "
+          f"{str(dtype).replace('torch.', '')}, built in {build_s:.1f} s), vocab {lay.vocab_size}; median of "
+          f"{args.calls} call(s), {args.warmup} warm-up call(s) per row.")
+    print(f"Window {L} positions (image {boa}, action {L - boa}); prefix {len(pre[0])} tokens; equal-work output "
+          f"{equal} positions (image + BOA + {args.actions} actions + EOA).\n")
+    with torch.no_grad():
+        for nt in threads:
+            if not cuda:
+                torch.set_num_threads(nt)
+            print(f"### {nt} thread(s)\n" if not cuda else "")
+            print("| decoder | mask | batch | forwards / call | s / call | tokens/s (paper count) | "
+                  "tokens/s (equal work) | AR forwards / forwards | AR time / time | peak MB |")
+            print("|---|---|---:|---:|---:|---:|---:|---:|---:|---:|")
+            ar_ref = None
+            for name, rule, B, fn in rows:
+                s, fw, tok, peak = measure(fn, args.calls, args.device, args.warmup)
+                if ar_ref is None and name.startswith("AR"):
+                    ar_ref = (fw, s)
+                fr = f"{ar_ref[0] / fw:.1f}x" if ar_ref else "-"
+                # batch rows: AR's time for B observations is B sequential calls
+                tr = f"{ar_ref[1] * B / s:.2f}x" if ar_ref else "-"
+                print(f"| {name} | {rule} | {B} | {fw:.0f} | {s:.3f} | {tok / s:.1f} | {equal * B / s:.1f} | {fr} "
+                      f"| {tr} | {peak:.0f} |", flush=True)
+            print()
+    print(PAPER)
+    print("The paper's 4.3x is a GPU (H100) wall-time figure. On a CPU a forward costs roughly in proportion to "
+          "its tokens, so the ratio of forward passes and the ratio of wall time are reported separately.")
 
 
 if __name__ == "__main__":

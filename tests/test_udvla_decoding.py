@@ -116,3 +116,15 @@ def test_baseline_decoders(setup):
     idr = id_decode(PrefixContext(bb, prefix, "token_level"), window, image_steps=4, action_steps=3, seed=0)
     _check_restriction(lay, window, idr)
     assert idr.forwards <= 4 + 3 + 1
+
+
+def test_jacobi_fixed_point_and_forced_eoa(setup):
+    """Benchmark settings: Jacobi iterated to its fixed point is greedy AR; eoa_at ends both at one slot."""
+    lay, bb, prefix, window = setup
+    ar = ar_decode(PrefixContext(bb, prefix, "causal"), window, eoa_at=5)
+    jac = jacobi_decode(PrefixContext(bb, prefix, "causal"), window, block=8, max_iter=None, eoa_at=5)
+    boa = int((window == lay.BOA).nonzero()[0])
+    assert ar.positions == jac.positions == boa + 6 and ar.window[boa + 5] == lay.EOA
+    assert torch.equal(ar.window, jac.window)
+    assert ar.forwards == boa + 5                                        # one forward per token after the prefix
+    assert max(jac.info["iterations"]) <= 8

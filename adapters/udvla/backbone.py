@@ -60,6 +60,23 @@ def build_lm(config, attn_implementation: str = "sdpa", seed: int | None = 0, de
     return model.to(device=device, dtype=dtype).eval()
 
 
+def random_lm(config, device: str = "cpu", dtype: torch.dtype = torch.bfloat16, seed: int = 0, std: float = 0.02):
+    """A randomly initialised ``Emu3ForCausalLM`` built straight on ``device`` in ``dtype`` (no float32 copy
+    on the host): for speed and memory measurements of the released 8B shape. Linear/embedding weights
+    ~ N(0, std), norms 1; RoPE buffers rebuilt (they are non-persistent)."""
+    lm = build_lm(config, empty=True)
+    lm = lm.to(dtype=dtype).to_empty(device=device)
+    gen = torch.Generator(device=device).manual_seed(seed)
+    with torch.no_grad():
+        for name, p in lm.named_parameters():
+            if p.dim() >= 2:
+                p.normal_(0.0, std, generator=gen)
+            else:
+                p.fill_(1.0)
+    lm.model.rotary_emb = type(lm.model.rotary_emb)(config=config).to(device)
+    return lm.eval()
+
+
 def _cache_kwarg(model) -> str:
     params = inspect.signature(model.model.forward).parameters
     return "cache" if "cache" in params else "past_key_values"

@@ -20,9 +20,23 @@ def _greedy(ctx: PrefixContext, hidden: torch.Tensor, kind: int) -> int:
     return int(ids[logits[0].argmax()])
 
 
+def _eoa_position(window: torch.Tensor, layout, eoa_at: int | None) -> int | None:
+    """Window position of action slot ``eoa_at`` (1 = the slot right after BOA), or None."""
+    if eoa_at is None:
+        return None
+    boa = int((window == layout.BOA).nonzero()[0])
+    if not 1 <= eoa_at < len(window) - boa:
+        raise ValueError(f"eoa_at={eoa_at} is outside the action window")
+    return boa + eoa_at
+
+
 @torch.no_grad()
-def ar_decode(ctx: PrefixContext, window: torch.Tensor, stop_at_eoa: bool = True) -> DecodeResult:
-    """One token per forward, prefix and accepted tokens in the KV cache (ctx needs use_cache)."""
+def ar_decode(ctx: PrefixContext, window: torch.Tensor, stop_at_eoa: bool = True,
+              eoa_at: int | None = None) -> DecodeResult:
+    """One token per forward, prefix and accepted tokens in the KV cache (ctx needs use_cache).
+
+    ``eoa_at`` (benchmarks with random weights): the action slot where EOA is emitted, as a trained model
+    would; the forward that predicts it still runs, so the work is that of a model stopping there."""
     if not ctx.use_cache:
         raise ValueError("ar_decode needs a PrefixContext with use_cache=True")
     t0, fw0, lay = time.perf_counter(), ctx.forwards, ctx.layout
@@ -31,8 +45,11 @@ def ar_decode(ctx: PrefixContext, window: torch.Tensor, stop_at_eoa: bool = True
     out = torch.full_like(init, lay.MASK)
     hidden = ctx.last_hidden[0, 0]
     n = len(init)
+    eoa_pos = _eoa_position(init, lay, eoa_at)
     for j in range(len(init)):
         tok = int(init[j]) if kinds[j] == FIXED else _greedy(ctx, hidden, int(kinds[j]))
+        if j == eoa_pos:
+            tok = lay.EOA
         out[j] = tok
         if stop_at_eoa and kinds[j] == ACTION and tok == lay.EOA:
             n = j + 1
@@ -44,9 +61,13 @@ def ar_decode(ctx: PrefixContext, window: torch.Tensor, stop_at_eoa: bool = True
 
 
 @torch.no_grad()
-def jacobi_decode(ctx: PrefixContext, window: torch.Tensor, block: int = 16, max_iter: int = 16,
-                  seed: int = 0, stop_at_eoa: bool = True) -> DecodeResult:
-    """PD-VLA style: guess a block, refine all of it in one causal forward until a fixed point, accept it."""
+def jacobi_decode(ctx: PrefixContext, window: torch.Tensor, block: int = 16, max_iter: int | None = 16,
+                  seed: int = 0, stop_at_eoa: bool = True, eoa_at: int | None = None) -> DecodeResult:
+    """PD-VLA style: guess a block, refine all of it in one causal forward until a fixed point, accept it.
+
+    ``max_iter=None`` iterates every block to its fixed point (at most ``block`` iterations: after i
+    iterations the first i+1 tokens are final), so the output is the greedy AR output. ``eoa_at``: as in
+    ``ar_decode``. ``info["iterations"]``: Jacobi iterations per block."""
     if not ctx.use_cache:
         raise ValueError("jacobi_decode needs a PrefixContext with use_cache=True")
     t0, fw0, lay = time.perf_counter(), ctx.forwards, ctx.layout
@@ -55,28 +76,41 @@ def jacobi_decode(ctx: PrefixContext, window: torch.Tensor, block: int = 16, max
     g = torch.Generator().manual_seed(seed)
     out = torch.full_like(init, lay.MASK)
     L, pos, n_done = len(init), 0, len(init)
+    eoa_pos = _eoa_position(init, lay, eoa_at)
+    iterations = []
     first_hidden = ctx.last_hidden[0, 0]
     while pos < L:
         n = min(block, L - pos)
         kk = kinds[pos:pos + n]
         fixed = kk == FIXED
         first = int(init[pos]) if fixed[0] else _greedy(ctx, first_hidden, int(kk[0]))
+        if pos == eoa_pos:
+            first = lay.EOA
         seen = ctx.prefix.cpu()
         guess = seen[torch.randint(len(seen), (n,), generator=g)]  # guesses from tokens already present
         guess[0] = first
         guess[fixed] = init[pos:pos + n][fixed]
-        cur, converged = guess, False
-        for _ in range(max_iter):
+        if eoa_pos is not None and pos < eoa_pos < pos + n:
+            guess[eoa_pos - pos] = lay.EOA
+        cur, converged, it = guess, False, 0
+        while max_iter is None or it < max_iter:
+            it += 1
             h = ctx.predict(cur, keep=True)  # rows 1..n-1 predict window positions 1..n-1
             new = cur.clone()
-            for i in range(1, n):
-                if not fixed[i]:
-                    new[i] = _greedy(ctx, h[i], int(kk[i]))
+            for kind in (IMAGE, ACTION):  # rows 1..n-1 of each kind, one LM-head call per kind
+                idx = ((kk == kind) & ~fixed).nonzero()[:, 0]
+                idx = idx[idx >= 1]
+                if len(idx):
+                    logits, ids = ctx.restricted_logits(h[idx.to(h.device)], kind)
+                    new[idx] = ids[logits.argmax(-1)].cpu()
+            if eoa_pos is not None and pos < eoa_pos < pos + n:
+                new[eoa_pos - pos] = lay.EOA
             if torch.equal(new, cur):
                 converged = True
                 break
             crop_cache(ctx.cache, ctx.P)
             cur = new
+        iterations.append(it)
         ctx.extend(cur, already_cached=converged)
         first_hidden = ctx.next_hidden()
         out[pos:pos + n] = cur
@@ -87,7 +121,8 @@ def jacobi_decode(ctx: PrefixContext, window: torch.Tensor, block: int = 16, max
                 out[n_done:] = lay.MASK
                 break
         pos += n
-    return DecodeResult(out, n_done, ctx.forwards - fw0, time.perf_counter() - t0, {"decoder": "jacobi"})
+    return DecodeResult(out, n_done, ctx.forwards - fw0, time.perf_counter() - t0,
+                        {"decoder": "jacobi", "iterations": iterations})
 
 
 @torch.no_grad()
