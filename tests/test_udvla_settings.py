@@ -128,3 +128,20 @@ def test_simpler_actions_are_converted(tmp_path):
     assert np.allclose(out["axangle"][:, 3:6], rpy_to_axangle(out["rpy"][:, 3:6]))
     assert np.allclose(out["maniskill3"][:, 3:6], axangle_to_maniskill3(rpy_to_axangle(out["rpy"][:, 3:6])))
     assert np.isin(out["rpy"][:, 6], (-1.0, 1.0)).all()
+
+
+def test_docs_table_matches_the_presets():
+    from pathlib import Path
+
+    doc = (Path(__file__).resolve().parents[1] / "docs" / "udvla.md").read_text()
+    rows = {line.split("|")[1].strip(): [c.strip() for c in line.split("|")[2:5]]
+            for line in doc.splitlines() if line.startswith("| ") and line.count("|") >= 6}
+    cal, lib, sim = PRESETS["calvin"], PRESETS["libero"], PRESETS["simpler"]
+    steps = rows["JD3P steps T"]
+    assert steps[0] == str(cal.steps) and steps[1].startswith(str(lib.steps)) and steps[2].startswith(str(sim.steps))
+    assert f"libero-96`: {PRESETS['libero-96'].steps}" in steps[1] and f"simpler-t5`: {PRESETS['simpler-t5'].steps}" in steps[2]
+    ids = rows["ID (two-stage) steps"]
+    assert ids[0] == f"{cal.id_image_steps} + {cal.id_action_steps}" and ids[1] == f"{lib.id_image_steps} + {lib.id_action_steps}"
+    assert [c.split()[0] for c in rows["action window (BOA + slots)"]] == [str(s.action_len) for s in (cal, lib, sim)]
+    assert [c.split()[0] for c in rows["action chunk T (FAST horizon)"]] == [str(s.chunk) for s in (cal, lib, sim)]
+    assert [c.strip("`").split("`")[0] for c in rows["FAST tokenizer"]] == [s.fast_tokenizer for s in (cal, lib, sim)]
