@@ -1,4 +1,4 @@
-"""`vla-bench`: eval, report, list, assets, serve."""
+"""`vla-bench`: eval, report, compare, list, assets, serve."""
 from __future__ import annotations
 
 import argparse
@@ -60,19 +60,41 @@ def _cmd_eval(args) -> int:
     if not args.no_report:
         from vla_bench.report import build_tables, load_runs, to_markdown, write_report
 
-        tables = build_tables(load_runs([run_dir]))
-        write_report(tables, run_dir)
+        runs = load_runs([run_dir])
+        tables = build_tables(runs)
+        write_report(tables, run_dir, runs)
+        _eval_html(runs, run_dir)
         print(to_markdown(tables))
     return 0
+
+
+def _eval_html(runs, run_dir: Path) -> None:
+    """What a run leaves behind: RUN/report.html (videos linked, embedded only while small; cheap)."""
+    try:
+        from vla_bench.html_report import HtmlOptions, write_html
+
+        write_html(runs, Path(run_dir) / "report.html", HtmlOptions(reference=True, budget_mb=10))
+    except Exception as exc:  # the run is saved; a report problem must not look like a failed run
+        print(f"warning: could not write {run_dir}/report.html: {exc}", file=sys.stderr)
 
 
 def _cmd_report(args) -> int:
     from vla_bench.report import build_tables, load_runs, to_json, to_markdown, write_report
 
-    tables = build_tables(load_runs(args.runs), reference=args.reference, ci=not args.no_ci)
+    runs = load_runs(args.runs)
+    tables = build_tables(runs, reference=args.reference, ci=not args.no_ci)
     out = Path(args.out) if args.out else (Path(args.runs[0]) if len(args.runs) == 1 else Path("results/report"))
-    paths = write_report(tables, out)
-    if args.format == "md":
+    paths = write_report(tables, out, runs)
+    if args.format == "html":
+        from vla_bench.html_report import HtmlOptions, write_html
+
+        opts = HtmlOptions(reference=args.reference, ci=not args.no_ci, failures=args.gallery,
+                           successes=max(1, args.gallery // 2) if args.gallery else 0, budget_mb=args.max_mb)
+        path, stats = write_html(runs, out / "report.html", opts)
+        paths.append(path)
+        print(f"{path} ({stats.bytes / 1e6:.1f} MB; {stats.plots} plots; videos: {stats.videos_embedded} embedded, "
+              f"{stats.videos_linked} linked, {stats.left_out} not in the gallery)")
+    elif args.format == "md":
         print(to_markdown(tables))
     elif args.format == "json":
         print(to_json(tables))
@@ -196,10 +218,21 @@ def build_parser() -> argparse.ArgumentParser:
     _add_eval(sub)
     p = sub.add_parser("report", help="tables from one or more run directories")
     p.add_argument("runs", nargs="+", help="run directories")
-    p.add_argument("--format", choices=["md", "csv", "json"], default="md", help="what to print")
+    p.add_argument("--format", choices=["md", "csv", "json", "html"], default="md",
+                   help="what to print; html: also write OUT/report.html (one self-contained file)")
     p.add_argument("--reference", action="store_true", help="add the published rows of the UD-VLA paper")
     p.add_argument("--no-ci", action="store_true", help="omit the 95%% intervals")
     p.add_argument("--out", help="folder for report.md/.json/.csv (default: the run dir, or results/report)")
+    p.add_argument("--gallery", type=int, default=12, metavar="N",
+                   help="html: first N failed and N/2 successful episodes with a video per run (default 12)")
+    p.add_argument("--max-mb", type=float, default=25.0, metavar="MB",
+                   help="html: size budget; videos beyond it are linked, not embedded (default 25)")
+    p = sub.add_parser("compare", help="paired comparison of two runs of the same protocol (B vs A)")
+    p.add_argument("run_a", help="run directory A (the baseline)")
+    p.add_argument("run_b", help="run directory B")
+    p.add_argument("--format", choices=["md", "json", "html"], default="md",
+                   help="what to print; html: write OUT/compare.html and print its path")
+    p.add_argument("--out", help="folder for compare.md/.json/.html (default: none; results/compare for html)")
     p = sub.add_parser("list", help="suites and policies; a suite's splits, tasks, protocol and episodes")
     p.add_argument("suite", nargs="?")
     p.add_argument("--split")
@@ -216,8 +249,23 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
+def _cmd_compare(args) -> int:
+    from vla_bench import compare
+
+    c = compare.compare_paths(args.run_a, args.run_b)
+    out = Path(args.out) if args.out else (Path("results/compare") if args.format == "html" else None)
+    paths = compare.write(c, out) if out is not None else []
+    if args.format == "html":
+        print(paths[2])
+    else:
+        print(compare.to_markdown(c) if args.format == "md" else compare.to_json(c))
+    if paths:
+        print(f"written: {', '.join(str(p) for p in paths)}", file=sys.stderr)
+    return 0
+
+
 COMMANDS = {"eval": _cmd_eval, "report": _cmd_report, "list": _cmd_list, "assets": _cmd_assets,
-            "serve": _cmd_serve}
+            "serve": _cmd_serve, "compare": _cmd_compare}
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -25,7 +25,7 @@ from vla_bench.types import EpisodeResult, VlaBenchError
 # Published rows ship as package data (vla_bench/reference/*.csv), so a non-editable install has them.
 REFERENCE_DIR = Path(str(resources.files("vla_bench").joinpath("reference")))
 EMPTY = "–"
-SCHEMA_VERSION = 1
+SCHEMA_VERSION = 2  # report.json; docs/report-json.md
 
 
 @dataclass
@@ -288,22 +288,111 @@ def to_markdown(tables: list[Table]) -> str:
     return "\n".join(parts)
 
 
-def to_json(tables: list[Table]) -> str:
-    """``rows``: the formatted cells; ``data``: the same rows as numbers (schema ``SCHEMA_VERSION``)."""
-    return json.dumps({"schema_version": SCHEMA_VERSION,
-                       **{t.name: {"title": t.title, "rows": t.frame.to_dict(orient="records"), "data": t.data,
-                                   "notes": [n for n in t.notes if n]} for t in tables}},
-                      indent=2, default=str)
+RESERVED_KEYS = ("schema_version", "harness_version", "runs", "tables")
+CELL_KEYS = ("text", "value", "lo", "hi", "n", "successes", "interval", "published")
 
 
-def write_report(tables: list[Table], out_dir: Path) -> list[Path]:
+def _clean(obj: Any) -> Any:
+    """JSON-safe: NaN/inf become null (json.dumps would write the invalid token NaN), numpy scalars plain."""
+    if isinstance(obj, dict):
+        return {str(k): _clean(v) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return [_clean(v) for v in obj]
+    if hasattr(obj, "item") and not isinstance(obj, (str, bytes)):
+        obj = obj.item()
+    if isinstance(obj, float) and (obj != obj or obj in (float("inf"), float("-inf"))):
+        return None
+    return obj
+
+
+def _json_cell(num: dict | None, text: Any, published: bool) -> dict[str, Any]:
+    """One metric cell of ``data``: the numbers, the formatted text beside them, which interval ``lo``/``hi``
+    are (Wilson 95% for rates, normal 95% for means of counts), and whether it is a published number."""
+    num = dict(num or {})
+    interval = None
+    if num.get("lo") is not None:
+        interval = "wilson95" if "successes" in num else "normal95"
+    cell = {"text": EMPTY if text is None or (isinstance(text, float) and text != text) else str(text),
+            "value": num.pop("value", None), "lo": num.pop("lo", None), "hi": num.pop("hi", None),
+            "n": num.pop("n", None), "successes": num.pop("successes", None), "interval": interval,
+            "published": published}
+    num.pop("published", None)
+    cell.update(num)  # e.g. ``of`` for a mean column
+    return cell
+
+
+def _json_table(t: Table, meta: dict[str, Any]) -> dict[str, Any]:
+    rows = t.frame.to_dict(orient="records")
+    data = []
+    for row, drow in zip(rows, t.data):
+        published = bool(drow.get("published"))
+        out = {}
+        for key, val in drow.items():
+            if key == "published":
+                continue
+            if isinstance(val, dict) or (val is None and key not in ("split",)):
+                out[key] = _json_cell(val, row.get(key), published)
+            else:
+                out[key] = val
+        out["published"] = published
+        data.append(out)
+    return {"title": t.title, "suite": meta.get("suite"), "kind": meta.get("kind"),
+            "columns": [str(c) for c in t.frame.columns], "rows": rows, "data": data,
+            "notes": [n for n in t.notes if n]}
+
+
+def run_info(run: Run) -> dict[str, Any]:
+    """What the JSON report says about one run: identity, protocol fingerprint, deviations, errors."""
+    m = run.manifest
+    errors = [e.error for e in run.results if e.error is not None]
+    reasons: dict[str, int] = defaultdict(int)
+    for err in errors:
+        reasons[(err.strip().splitlines() or [""])[0][:200]] += 1
+    sessions = m.get("sessions") or [{}]
+    return {"path": str(run.path), "name": run.path.name, "suite": run.suite, "split": m.get("split"),
+            "label": run.label, "policy": m.get("policy"),
+            "protocol_fingerprint": m.get("protocol_fingerprint"),
+            "protocol_version": (m.get("protocol") or {}).get("version"),
+            "deviations": list(m.get("deviations") or []), "warnings": run.warnings,
+            "episodes": len(run.results), "episodes_requested": m.get("episodes_requested"),
+            "successes": sum(bool(e.success) for e in run.results), "errors": len(errors),
+            "error_reasons": dict(sorted(reasons.items(), key=lambda kv: -kv[1])),
+            "videos": sum(e.video is not None for e in run.results),
+            "harness_version": sessions[-1].get("harness_version"), "git_commit": sessions[-1].get("git_commit")}
+
+
+def _table_meta(runs: list[Run]) -> dict[str, dict[str, Any]]:
+    meta: dict[str, dict[str, Any]] = {}
+    for r in runs:
+        for spec in layout_of(r).tables:
+            meta.setdefault(spec.name, {"suite": r.suite, "kind": spec.kind})
+    return meta
+
+
+def to_json(tables: list[Table], runs: list[Run] | None = None) -> str:
+    """The report as data, schema ``SCHEMA_VERSION`` (docs/report-json.md): ``runs`` (fingerprints,
+    deviations, error counts), ``tables`` (names in order) and one object per table with ``rows`` (the
+    formatted cells) and ``data`` (every metric cell as numbers with its text beside it)."""
+    from vla_bench import __version__
+
+    meta = _table_meta(runs or [])
+    doc: dict[str, Any] = {"schema_version": SCHEMA_VERSION, "harness_version": __version__,
+                           "runs": [run_info(r) for r in runs or []], "tables": [t.name for t in tables]}
+    for t in tables:
+        if t.name in RESERVED_KEYS:
+            raise VlaBenchError(f"report table name {t.name!r} is reserved in report.json; rename the table")
+        doc[t.name] = _json_table(t, meta.get(t.name, {}))
+    return json.dumps(_clean(doc), indent=2, default=str, allow_nan=False)
+
+
+def write_report(tables: list[Table], out_dir: Path, runs: list[Run] | None = None) -> list[Path]:
     out_dir = Path(out_dir)
     if out_dir.exists() and not out_dir.is_dir():
         raise VlaBenchError(f"report output {out_dir} is a file, not a folder; pass --out FOLDER")
     out_dir.mkdir(parents=True, exist_ok=True)
     paths = [out_dir / "report.md", out_dir / "report.json"]
     paths[0].write_text(to_markdown(tables))
-    paths[1].write_text(to_json(tables))
+    paths[1].write_text(to_json(tables, runs))
     for t in tables:
         p = out_dir / f"{t.name}.csv"
         t.frame.to_csv(p, index=False)

@@ -27,6 +27,7 @@ LIBERO_REPORT = ReportLayout(
     ),
     split_titles={**{s: t for s, (t, _) in _SUITE_COLUMNS.items()}, "libero_90": "LIBERO-90"},
     reference_csv="libero.csv",
+    plots=("rates", "breakdown"), plot_reference=("UD-VLA",),
 )
 
 

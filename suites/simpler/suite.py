@@ -26,6 +26,7 @@ SIMPLER_REPORT = ReportLayout(
                        Column("Overall", "flag:grasped", ci=False))),
     ),
     reference_csv="simpler.csv",
+    plots=("rates",), plot_reference=("UD-VLA",),
 )
 
 

@@ -1,0 +1,342 @@
+"""`vla-bench compare RUN_A RUN_B`: is B better than A on the same episodes?
+
+Only runs with the same suite and protocol fingerprint are compared, and only over the episodes both
+finished (errored episodes count as failures, as in the report). Paired statistics, B − A:
+
+* success: exact McNemar test (two-sided binomial test on the discordant pairs, ``scipy.stats.binomtest``)
+  and Newcombe's hybrid-score interval for a paired difference of proportions (Newcombe 1998, method 10);
+* mean subtasks in a row (suites whose layout has ``chain_length > 1``, e.g. CALVIN's Avg. Len.): paired t
+  interval and p-value, and a paired bootstrap percentile interval (10,000 resamples, fixed seed);
+* the same success statistics per task (p-values not adjusted for multiple comparisons).
+"""
+from __future__ import annotations
+
+import json
+import math
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from vla_bench.metrics import wilson
+from vla_bench.report import Run, _clean, layout_of, load_runs, run_info
+from vla_bench.types import EpisodeResult, VlaBenchError
+
+COMPARE_SCHEMA_VERSION = 1
+BOOTSTRAP_SEED = 0
+BOOTSTRAP_RESAMPLES = 10_000
+Z95 = 1.959963984540054
+
+
+def mcnemar_exact(a_only: int, b_only: int) -> float:
+    """Two-sided exact McNemar p-value: binomial test of ``b_only`` of the discordant pairs against 1/2."""
+    from scipy.stats import binomtest
+
+    n = a_only + b_only
+    return 1.0 if n == 0 else float(binomtest(b_only, n, 0.5).pvalue)
+
+
+def newcombe_paired(both: int, a_only: int, b_only: int, neither: int, z: float = Z95) -> tuple[float, float]:
+    """95% interval for p_B − p_A from paired binary outcomes (Newcombe 1998, method 10, as worked in
+    Altman et al., *Statistics with confidence*, 2000: the Wilson score limits of each proportion combined
+    with the phi correlation of the pairs)."""
+    n = both + a_only + b_only + neither
+    if n == 0:
+        return -1.0, 1.0
+    pa, pb = (both + a_only) / n, (both + b_only) / n
+    la, ua = wilson(both + a_only, n, z)
+    lb, ub = wilson(both + b_only, n, z)
+    # rows: B success/fail; columns: A success/fail
+    r1, r2, c1, c2 = both + b_only, a_only + neither, both + a_only, b_only + neither
+    denom = r1 * r2 * c1 * c2
+    # phi of the pairs, with Newcombe's continuity adjustment of ad − bc (0 when it is within n/2 above 0)
+    adbc = both * neither - a_only * b_only
+    adj = adbc - n / 2 if adbc > n / 2 else (adbc if adbc < 0 else 0.0)
+    phi = adj / math.sqrt(denom) if denom else 0.0
+    d = pb - pa
+    lower = math.sqrt(max(0.0, (pb - lb) ** 2 - 2 * phi * (pb - lb) * (ua - pa) + (ua - pa) ** 2))
+    upper = math.sqrt(max(0.0, (ub - pb) ** 2 - 2 * phi * (ub - pb) * (pa - la) + (pa - la) ** 2))
+    return max(-1.0, d - lower), min(1.0, d + upper)
+
+
+def paired_bootstrap(x: np.ndarray, y: np.ndarray, seed: int = BOOTSTRAP_SEED,
+                     resamples: int = BOOTSTRAP_RESAMPLES) -> tuple[float, float]:
+    """Percentile 95% interval of mean(y − x), resampling pairs with replacement (deterministic)."""
+    d = np.asarray(y, float) - np.asarray(x, float)
+    n = len(d)
+    if n == 0:
+        return float("nan"), float("nan")
+    rng = np.random.default_rng(seed)
+    means = np.empty(resamples)
+    step = max(1, 2_000_000 // n)  # bounded memory: at most ~2M indices at once
+    for s in range(0, resamples, step):
+        k = min(step, resamples - s)
+        means[s:s + k] = d[rng.integers(0, n, size=(k, n))].mean(axis=1)
+    lo, hi = np.percentile(means, [2.5, 97.5])
+    return float(lo), float(hi)
+
+
+def paired_t(x: np.ndarray, y: np.ndarray) -> tuple[float, tuple[float, float], float]:
+    """Mean of y − x, its paired t 95% interval and two-sided p-value."""
+    from scipy import stats
+
+    d = np.asarray(y, float) - np.asarray(x, float)
+    n = len(d)
+    mean = float(d.mean()) if n else float("nan")
+    if n < 2:
+        return mean, (float("nan"), float("nan")), float("nan")
+    sd = float(d.std(ddof=1))
+    if sd == 0:
+        return mean, (mean, mean), 1.0 if mean == 0 else 0.0
+    half = float(stats.t.ppf(0.975, n - 1)) * sd / math.sqrt(n)
+    p = float(2 * stats.t.sf(abs(mean) / (sd / math.sqrt(n)), n - 1))
+    return mean, (mean - half, mean + half), p
+
+
+def _success_stats(pairs: list[tuple[EpisodeResult, EpisodeResult]]) -> dict[str, Any]:
+    sa = [bool(a.success) for a, _ in pairs]
+    sb = [bool(b.success) for _, b in pairs]
+    both = sum(x and y for x, y in zip(sa, sb))
+    a_only = sum(x and not y for x, y in zip(sa, sb))
+    b_only = sum(y and not x for x, y in zip(sa, sb))
+    n = len(pairs)
+    neither = n - both - a_only - b_only
+    lo, hi = newcombe_paired(both, a_only, b_only, neither)
+    ka, kb = both + a_only, both + b_only
+    return {"n": n, "a": {"successes": ka, "rate": ka / n if n else None},
+            "b": {"successes": kb, "rate": kb / n if n else None},
+            "diff": (kb - ka) / n if n else None, "ci": [lo, hi], "ci_method": "newcombe-paired-95",
+            "both": both, "a_only": a_only, "b_only": b_only, "neither": neither,
+            "p_value": mcnemar_exact(a_only, b_only), "test": "mcnemar-exact"}
+
+
+@dataclass
+class Comparison:
+    a: Run
+    b: Run
+    shared: list[tuple[EpisodeResult, EpisodeResult]]
+    only_a: int
+    only_b: int
+    chain_length: int
+    success: dict[str, Any] = field(default_factory=dict)
+    chain: dict[str, Any] | None = None
+    per_task: list[dict[str, Any]] = field(default_factory=list)
+
+    @property
+    def names(self) -> tuple[str, str]:
+        la, lb = self.a.label, self.b.label
+        if la == lb:
+            la, lb = f"{la} ({self.a.path.name})", f"{lb} ({self.b.path.name})"
+        return f"A: {la}", f"B: {lb}"
+
+    def to_dict(self) -> dict[str, Any]:
+        ra, rb = run_info(self.a), run_info(self.b)
+        errs = {"a": sum(x.error is not None for x, _ in self.shared),
+                "b": sum(y.error is not None for _, y in self.shared)}
+        return _clean({
+            "schema_version": COMPARE_SCHEMA_VERSION, "kind": "compare",
+            "a": {**ra, "name_in_report": self.names[0]}, "b": {**rb, "name_in_report": self.names[1]},
+            "suite": self.a.suite, "split": self.a.manifest.get("split"),
+            "protocol_fingerprint": self.a.manifest.get("protocol_fingerprint"),
+            "episodes_compared": len(self.shared), "episodes_only_a": self.only_a, "episodes_only_b": self.only_b,
+            "errors_in_compared": errs, "success": self.success, "chain": self.chain, "per_task": self.per_task,
+            "bootstrap": {"seed": BOOTSTRAP_SEED, "resamples": BOOTSTRAP_RESAMPLES},
+        })
+
+
+def _protocol_diff(a: dict, b: dict) -> list[str]:
+    pa, pb = a.get("protocol") or {}, b.get("protocol") or {}
+    keys = sorted(k for k in set(pa) | set(pb) if pa.get(k) != pb.get(k))
+    out = []
+    for k in keys[:8]:
+        va, vb = json.dumps(pa.get(k), default=str), json.dumps(pb.get(k), default=str)
+        out.append(f"{k}: A {va[:80]}, B {vb[:80]}")
+    return out + ([f"... and {len(keys) - 8} more"] if len(keys) > 8 else [])
+
+
+def check_comparable(a: Run, b: Run) -> None:
+    """Refuse, saying why, to compare runs of different suites or protocols."""
+    if a.suite != b.suite:
+        raise VlaBenchError(f"refusing to compare runs of different suites: {a.path} is {a.suite}, {b.path} is {b.suite}")
+    fa, fb = a.manifest.get("protocol_fingerprint"), b.manifest.get("protocol_fingerprint")
+    if not fa or not fb:
+        missing = a.path if not fa else b.path
+        raise VlaBenchError(f"refusing to compare: {missing} records no protocol fingerprint")
+    if fa != fb:
+        lines = [f"  A {a.path}: fingerprint {fa}, split {a.manifest.get('split')}, deviations: "
+                 f"{'; '.join(a.manifest.get('deviations') or []) or 'none'}",
+                 f"  B {b.path}: fingerprint {fb}, split {b.manifest.get('split')}, deviations: "
+                 f"{'; '.join(b.manifest.get('deviations') or []) or 'none'}"]
+        diff = _protocol_diff(a.manifest, b.manifest)
+        if diff:
+            lines.append("  protocol differences: " + "; ".join(diff))
+        raise VlaBenchError("refusing to compare runs with different protocols (their numbers are not measured "
+                            "the same way):\n" + "\n".join(lines))
+
+
+def compare_runs(a: Run, b: Run) -> Comparison:
+    check_comparable(a, b)
+    ra = {e.episode_id: e for e in a.results}
+    rb = {e.episode_id: e for e in b.results}
+    ids = sorted(set(ra) & set(rb), key=lambda i: ra[i].index)
+    if not ids:
+        raise VlaBenchError(f"refusing to compare: {a.path} ({len(ra)} episodes) and {b.path} ({len(rb)} episodes) "
+                            "share no finished episode")
+    shared = [(ra[i], rb[i]) for i in ids]
+    L = layout_of(a).chain_length
+    cmp = Comparison(a, b, shared, len(ra) - len(ids), len(rb) - len(ids), L)
+    cmp.success = _success_stats(shared)
+    if L > 1:
+        x = np.array([min(int(p.subtasks_completed), L) for p, _ in shared], float)
+        y = np.array([min(int(q.subtasks_completed), L) for _, q in shared], float)
+        mean, ci, p = paired_t(x, y)
+        cmp.chain = {"chain_length": L, "a": float(x.mean()), "b": float(y.mean()), "diff": mean,
+                     "ci": list(ci), "ci_method": "paired-t-95", "p_value": p, "test": "paired-t",
+                     "bootstrap_ci": list(paired_bootstrap(x, y))}
+    tasks: dict[str, list] = {}
+    for pa, pb in shared:
+        tasks.setdefault(pa.task, []).append((pa, pb))
+    cmp.per_task = [{"task": t, **_success_stats(ps)} for t, ps in tasks.items()]
+    return cmp
+
+
+def compare_paths(a: str | Path, b: str | Path) -> Comparison:
+    ra, rb = load_runs([a, b])
+    return compare_runs(ra, rb)
+
+
+# ------------------------------------------------------------------------------------------ output
+
+def _pct(v: float | None) -> str:
+    return "–" if v is None or v != v else f"{100 * v:.1f}%"
+
+
+def _pts(v: float | None) -> str:
+    return "–" if v is None or v != v else f"{100 * v:+.1f}"
+
+
+def _p(v: float | None) -> str:
+    if v is None or v != v:
+        return "–"
+    return f"{v:.2g}" if v < 0.001 else f"{v:.3f}"
+
+
+def summary_rows(c: Comparison) -> list[dict[str, str]]:
+    la, lb = c.names
+    s = c.success
+    rows = [{"Metric": "Success", la: f"{_pct(s['a']['rate'])} ({s['a']['successes']}/{s['n']})",
+             lb: f"{_pct(s['b']['rate'])} ({s['b']['successes']}/{s['n']})",
+             "B − A": f"{_pts(s['diff'])} pts", "95% CI": f"[{_pts(s['ci'][0])}, {_pts(s['ci'][1])}] (Newcombe paired)",
+             "Test": f"McNemar exact p={_p(s['p_value'])} (A only {s['a_only']}, B only {s['b_only']})"}]
+    if c.chain:
+        ch = c.chain
+        rows.append({"Metric": f"Avg. Len. (0–{ch['chain_length']})", la: f"{ch['a']:.3f}", lb: f"{ch['b']:.3f}",
+                     "B − A": f"{ch['diff']:+.3f}",
+                     "95% CI": f"[{ch['ci'][0]:+.3f}, {ch['ci'][1]:+.3f}] (paired t); "
+                               f"[{ch['bootstrap_ci'][0]:+.3f}, {ch['bootstrap_ci'][1]:+.3f}] (bootstrap)",
+                     "Test": f"paired t p={_p(ch['p_value'])}"})
+    return rows
+
+
+def task_rows(c: Comparison) -> list[dict[str, Any]]:
+    la, lb = c.names
+    return [{"Task": t["task"], "N": t["n"], la: _pct(t["a"]["rate"]), lb: _pct(t["b"]["rate"]),
+             "B − A (pts)": _pts(t["diff"]), "95% CI": f"[{_pts(t['ci'][0])}, {_pts(t['ci'][1])}]",
+             "A only": t["a_only"], "B only": t["b_only"], "McNemar p": _p(t["p_value"])} for t in c.per_task]
+
+
+def notes(c: Comparison) -> list[str]:
+    la, lb = c.names
+    out = [f"{la} ({c.a.path}), {lb} ({c.b.path}); suite {c.a.suite}, split {c.a.manifest.get('split')}, "
+           f"protocol fingerprint {c.a.manifest.get('protocol_fingerprint')}.",
+           f"{len(c.shared)} episodes finished by both runs are compared pairwise"
+           + (f"; left out: {c.only_a} only in A, {c.only_b} only in B." if c.only_a or c.only_b else ".")]
+    ea = sum(x.error is not None for x, _ in c.shared)
+    eb = sum(y.error is not None for _, y in c.shared)
+    if ea or eb:
+        out.append(f"Errored episodes count as failures: {ea} in A, {eb} in B among the compared ones.")
+    devs = c.a.manifest.get("deviations") or []
+    if devs:
+        out.append("Both runs deviate from the official protocol in the same way: " + "; ".join(devs))
+    out.append("Per-task p-values are not adjusted for multiple comparisons.")
+    if c.chain:
+        out.append(f"Bootstrap: {BOOTSTRAP_RESAMPLES} paired resamples, seed {BOOTSTRAP_SEED}.")
+    return out
+
+
+def to_markdown(c: Comparison) -> str:
+    import pandas as pd
+
+    la, lb = c.names
+    md = dict(index=False, disable_numparse=True)
+    parts = [f"### Compare: {lb} vs {la}\n", pd.DataFrame(summary_rows(c)).to_markdown(**md), "",
+             "\n".join(f"- {n}" for n in notes(c)), "", "### Per task\n",
+             pd.DataFrame(task_rows(c)).to_markdown(**md), ""]
+    return "\n".join(parts)
+
+
+def to_json(c: Comparison) -> str:
+    return json.dumps(c.to_dict(), indent=2, allow_nan=False)
+
+
+def _plot(c: Comparison) -> str:
+    from vla_bench.html_report import _figure, figure_html
+
+    tasks = c.per_task
+    fig = _figure(8, min(1.4 + 0.28 * len(tasks), 30))
+    ax = fig.add_subplot()
+    ys = np.arange(len(tasks))
+    d = np.array([100 * t["diff"] for t in tasks])
+    lo = np.array([100 * t["ci"][0] for t in tasks])
+    hi = np.array([100 * t["ci"][1] for t in tasks])
+    colors = ["#2e7d32" if low > 0 else "#c62828" if high < 0 else "#546e7a" for low, high in zip(lo, hi)]
+    ax.errorbar(d, ys, xerr=np.array([d - lo, hi - d]), fmt="none", ecolor="#555", elinewidth=1, capsize=2)
+    ax.scatter(d, ys, c=colors, zorder=3, s=18)
+    ax.axvline(0, color="#222", linewidth=0.8)
+    ax.set_yticks(ys, [t["task"][:50] for t in tasks], fontsize=8)
+    ax.invert_yaxis()
+    ax.set_xlim(-100, 100)
+    ax.set_xlabel("success B − A (points)")
+    ax.grid(axis="x", alpha=0.3)
+    ax.set_title("Per-task success difference (Newcombe paired 95% CI)", fontsize=11)
+    return figure_html(fig, "Per task: B − A success with a paired 95% interval; green/red where the interval "
+                            "excludes 0.")
+
+
+def to_html(c: Comparison) -> str:
+    import pandas as pd
+
+    from vla_bench.html_report import notes_html, page
+    from vla_bench.report import Table
+
+    la, lb = c.names
+    summary = Table("compare", pd.DataFrame(summary_rows(c)), title="Summary")
+    per = Table("compare_per_task", pd.DataFrame(task_rows(c)), title="Per task")
+    from vla_bench.html_report import table_html
+
+    body = (f"<h2>{_esc(lb)} vs {_esc(la)}</h2>{table_html(summary)}{notes_html(notes(c))}"
+            f"<h3>Per task</h3>{_plot(c)}{table_html(per)}")
+    return page(f"vla-bench compare: {lb} vs {la}", body, data_json=to_json(c))
+
+
+def _esc(x: Any) -> str:
+    from vla_bench.html_report import esc
+
+    return esc(x)
+
+
+def write(c: Comparison, out_dir: Path) -> list[Path]:
+    out_dir = Path(out_dir)
+    if out_dir.exists() and not out_dir.is_dir():
+        raise VlaBenchError(f"compare output {out_dir} is a file, not a folder; pass --out FOLDER")
+    out_dir.mkdir(parents=True, exist_ok=True)
+    paths = [out_dir / "compare.md", out_dir / "compare.json", out_dir / "compare.html"]
+    paths[0].write_text(to_markdown(c))
+    paths[1].write_text(to_json(c))
+    paths[2].write_text(to_html(c), encoding="utf-8")
+    return paths
+
+
+__all__ = ["Comparison", "compare_runs", "compare_paths", "check_comparable", "mcnemar_exact", "newcombe_paired",
+           "paired_bootstrap", "paired_t", "to_markdown", "to_json", "to_html", "write"]
