@@ -75,14 +75,44 @@ def _load(target: Callable[..., Any] | str, kind: str, name: str) -> Callable[..
     try:
         mod = importlib.import_module(module)
     except ModuleNotFoundError as exc:
+        if not module.startswith("vla_bench."):
+            if exc.name and (module == exc.name or module.startswith(exc.name + ".")):
+                raise VlaBenchError(
+                    f"{kind} {name!r}: no module named {exc.name!r}. Check the spelling, and that it is importable "
+                    f"from here (installed, or its folder on PYTHONPATH: `python -c 'import {module}'`)."
+                ) from None
+            raise VlaBenchError(_import_failure(kind, name, module, exc)) from None
         raise VlaBenchError(
             f"{kind} {name!r} needs module {exc.name!r}, which is not installed. "
             f"Install the matching extra, e.g. `pip install -e '.[all]'` (or `make install`)."
-        ) from exc
+        ) from None
+    except Exception as exc:  # the module itself is broken: say where, not 20 frames of importlib
+        raise VlaBenchError(_import_failure(kind, name, module, exc)) from None
     try:
         return getattr(mod, attr)
     except AttributeError as exc:
         raise VlaBenchError(f"{kind} {name!r}: {module!r} has no attribute {attr!r}") from exc
+
+
+def _import_failure(kind: str, name: str, module: str, exc: BaseException) -> str:
+    """One paragraph for a module that raised while being imported: the error, the file and line, the hint."""
+    import linecache
+    import traceback
+
+    where, code = "", ""
+    if isinstance(exc, SyntaxError) and exc.filename:
+        where, code = f"{exc.filename}, line {exc.lineno}", (exc.text or "").strip()
+        what = f"{type(exc).__name__}: {exc.msg}"
+    else:
+        frames = [f for f in traceback.extract_tb(exc.__traceback__) if "importlib" not in f.filename]
+        if frames:
+            f = frames[-1]
+            where, code = f"{f.filename}, line {f.lineno}", (f.line or linecache.getline(f.filename, f.lineno)).strip()
+        what = f"{type(exc).__name__}: {exc}"
+    text = f"{kind} {name!r}: importing module {module!r} failed: {what}"
+    if where:
+        text += f"\n  {where}" + (f"\n    {code}" if code else "")
+    return text + (f"\nHint: fix the error above; `python -c 'import {module}'` shows the full traceback.")
 
 
 def resolve(kind: str, name: str) -> Callable[..., Any]:
@@ -92,9 +122,13 @@ def resolve(kind: str, name: str) -> Callable[..., Any]:
     if ":" in name:
         return _load(name, kind, name)
     raise VlaBenchError(
-        f"unknown {kind} {name!r}; known {kind}s: {', '.join(sorted(table))} "
+        f"unknown {kind} {name!r}; known {_plural(kind)}: {', '.join(sorted(table))} "
         f"(or pass 'module:attr' of your own {kind})"
     )
+
+
+def _plural(kind: str) -> str:
+    return kind[:-1] + "ies" if kind.endswith("y") else kind + "s"
 
 
 def check_options(kind: str, name: str, options: dict[str, Any]) -> None:

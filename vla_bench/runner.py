@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import os
 import tempfile
+import sys
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Iterable
@@ -93,13 +94,64 @@ def prepare(cfg: EvalConfig):
     suite = registry.make_suite(cfg.suite, **cfg.suite_options)
     split = check_split(suite, cfg.split)
     episodes = select_episodes(suite, split, cfg.episodes, cfg.episodes_per_task, cfg.tasks)
+    if cfg.episodes is not None and cfg.episodes > len(episodes):
+        what = "the selected tasks have" if cfg.tasks or cfg.episodes_per_task else "the split has"
+        print(f"vla-bench: note: --episodes {cfg.episodes}: {what} {len(episodes)} episodes; evaluating all "
+              f"{len(episodes)}", file=sys.stderr)
     protocol = suite.protocol(split)
     registry.check_options("policy", cfg.policy, cfg.policy_options)
+    label, auto_warning = cfg.label, None
+    if cfg.policy == "udvla" and not cfg.policy_options.get("checkpoint"):
+        auto_warning = (f"{cfg.label or RANDOM_TINY_LABEL}: UD-VLA without a checkpoint, i.e. a tiny randomly "
+                        "initialised model (a harness test); not the paper's UD-VLA")
+        print(f"vla-bench: warning: --policy udvla without --policy-arg checkpoint=DIR builds a tiny random model; "
+              f"its rows are labelled {cfg.label or RANDOM_TINY_LABEL!r} and are not the paper's UD-VLA",
+              file=sys.stderr)
+        label = cfg.label or RANDOM_TINY_LABEL
     manifest = build_manifest(suite, cfg.suite, split, protocol, cfg.policy, cfg.policy_options, episodes,
                               selection={"episodes": cfg.episodes, "episodes_per_task": cfg.episodes_per_task,
-                                         "tasks": cfg.tasks}, label=cfg.label)
+                                         "tasks": cfg.tasks}, label=label)
+    if auto_warning:
+        manifest["warnings"] = list(manifest.get("warnings", [])) + [auto_warning]
+        if not cfg.label:
+            manifest["label_auto"] = True
     name = cfg.run_name or _slug(f"{suite.name}-{split}-{cfg.policy}")
     return suite, split, episodes, protocol, manifest, Path(cfg.results_dir) / name
+
+
+RANDOM_TINY_LABEL = "udvla-random-tiny"
+_SELECTION_KEYS = ("episodes", "episodes_per_task", "tasks")
+
+
+def _describe_selection(sel: dict[str, Any]) -> str:
+    parts = [f"--episodes {sel['episodes']}"] if sel.get("episodes") is not None else []
+    if sel.get("episodes_per_task") is not None:
+        parts.append(f"--episodes-per-task {sel['episodes_per_task']}")
+    parts += [f"--task {t}" for t in sel.get("tasks") or []]
+    return " ".join(parts) or "all episodes"
+
+
+def _record_coverage(store, suite, split: str, episodes: list[EpisodeSpec]) -> None:
+    """Record how many episodes the run covers over all its sessions' selections (``episodes_requested``)
+    and, when the selections differ, a note for the report naming them."""
+    from vla_bench.store import COVERAGE_NOTE
+
+    selections = [s for s in store.manifest.get("selections") or [] if isinstance(s, dict)]
+    ids = {e.episode_id for e in episodes}
+    groups: dict[str, list] = {}
+    for sel in selections:
+        groups.setdefault(_describe_selection(sel), []).append(sel.get("session", "?"))
+    for sel in selections[:-1]:
+        try:
+            ids |= {e.episode_id for e in select_episodes(suite, split, *(sel.get(k) for k in _SELECTION_KEYS))}
+        except (VlaBenchError, TypeError):
+            pass  # a selection this suite no longer accepts: what it ran is in the results
+    note = None
+    if len(groups) > 1:
+        note = (f"{COVERAGE_NOTE}{store.root.name} covers {len(ids)} episodes, the union of its sessions' "
+                "selections: " + "; ".join(f"{d} (session{'s' if len(v) > 1 else ''} {', '.join(map(str, v))})"
+                                             for d, v in groups.items()))
+    store.set_coverage(len(ids), note)
 
 
 def evaluate(cfg: EvalConfig, backend: Backend | None = None) -> Path:
@@ -108,6 +160,7 @@ def evaluate(cfg: EvalConfig, backend: Backend | None = None) -> Path:
 
     suite, split, episodes, protocol, manifest, run_dir = prepare(cfg)
     store = RunStore.open(run_dir, manifest)
+    _record_coverage(store, suite, split, episodes)
     sockets = tempfile.TemporaryDirectory(prefix="vla-bench-") if cfg.policy_workers else None
     try:
         job = Job(suite=cfg.suite, suite_options=cfg.suite_options, policy=cfg.policy,

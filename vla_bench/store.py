@@ -11,16 +11,25 @@ append of one small record, and the file stays greppable, diffable and trivially
 shards. A crash (even ``kill -9``) can only leave a partial last line, which is detected and cut off on the
 next open; every complete line was fsynced before the next episode was recorded. A lock file keeps two
 drivers from writing to one run at once.
+
+Damaged files (a disk error, a bad copy, a hand edit) never give a traceback: a manifest that is not a JSON
+object with the expected fields is refused with a message naming the file and position; an episodes line
+that is not a valid record is named (file, line, reason) by ``load_run`` (the report) and, when the run is
+resumed, moved to ``episodes.quarantine.jsonl`` (appended, with its line number and reason) so that its
+episode runs again; every valid line is kept byte for byte.
 """
 from __future__ import annotations
 
+import base64
+import datetime
 import fcntl
 import json
+import math
 import os
 import platform
 import subprocess
 import sys
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -29,6 +38,7 @@ from vla_bench.types import SECRET_NAME, EpisodeResult, VlaBenchError, redact, t
 
 MANIFEST = "manifest.json"
 EPISODES = "episodes.jsonl"
+QUARANTINE = "episodes.quarantine.jsonl"
 # Keys of the manifest that must match for a run to be resumed.
 CONFIG_KEYS = ("suite", "split", "suite_options", "policy", "policy_config", "protocol_fingerprint")
 
@@ -75,6 +85,7 @@ def build_manifest(suite, suite_ref: str, split: str, protocol, policy: str, pol
         "asset_checksums": dict(protocol.asset_checksums),
         "seeds": {e.episode_id: e.seed for e in episodes[:2000]},
         "episodes_requested": len(episodes), "selection": selection,
+        "selections": [{**selection, "session": 1, "episodes_selected": len(episodes)}],
         "packages": package_versions(tuple(suite.packages)), "sessions": [session_info()],
     }
     if label:
@@ -83,28 +94,125 @@ def build_manifest(suite, suite_ref: str, split: str, protocol, policy: str, pol
 
 
 def _write_atomic(path: Path, text: str) -> None:
+    _write_atomic_bytes(path, text.encode())
+
+
+def _write_atomic_bytes(path: Path, data: bytes) -> None:
     tmp = path.with_suffix(path.suffix + ".tmp")
-    with open(tmp, "w") as f:
-        f.write(text)
+    with open(tmp, "wb") as f:
+        f.write(data)
         f.flush()
         os.fsync(f.fileno())
     os.replace(tmp, path)
 
 
+class BadRecord(ValueError):
+    """An episodes line that is not a valid record; the message is the reason."""
+
+
+_OPTIONAL = {  # field -> (accepted types, description); bool is not an int here
+    "subtasks_completed": ((int,), "a non-negative integer"), "steps": ((int,), "a non-negative integer"),
+    "wall_time": ((int, float), "a number"), "attempt": ((int,), "an integer >= 1"),
+    "error": ((str, type(None)), "a string or null"), "video": ((str, type(None)), "a string or null"),
+    "metrics": ((dict,), "an object"), "subtasks": ((list,), "a list"),
+}
+
+
+def _typed(value: Any, types: tuple[type, ...]) -> bool:
+    return isinstance(value, types) and not (isinstance(value, bool) and bool not in types)
+
+
+def parse_record(raw: bytes) -> EpisodeResult:
+    """One episodes line (without its newline) as an EpisodeResult; BadRecord saying why it is not one."""
+    try:
+        text = raw.decode("utf-8")
+    except UnicodeDecodeError as exc:
+        raise BadRecord(f"not UTF-8 text (byte 0x{raw[exc.start]:02x} at column {exc.start + 1})") from None
+    if not text.strip():
+        raise BadRecord("an empty line" if not text else "a blank line")
+    if "\x00" in text:
+        raise BadRecord(f"NUL bytes at column {text.index(chr(0)) + 1}")
+    try:
+        d = json.loads(text)
+    except ValueError as exc:
+        raise BadRecord(f"not JSON ({getattr(exc, 'msg', exc)} at column {getattr(exc, 'colno', '?')})") from None
+    except RecursionError:
+        raise BadRecord("not JSON (nested too deeply)") from None
+    if not isinstance(d, dict):
+        raise BadRecord(f"a JSON {_json_type(d)}, not an episode record (an object)")
+    for key, types, what in (("episode_id", (str,), "a non-empty string"), ("index", (int,), "a non-negative integer"),
+                             ("task", (str,), "a string"), ("success", (bool,), "true or false")):
+        if key not in d:
+            raise BadRecord(f"field {key!r} is missing")
+        if not _typed(d[key], types) or (key == "episode_id" and not d[key]) or (key == "index" and d[key] < 0):
+            raise BadRecord(f"field {key!r} must be {what}, got {_short(d[key])}")
+    for key, (types, what) in _OPTIONAL.items():
+        if key in d and (not _typed(d[key], types) or (key in ("subtasks_completed", "steps") and d[key] < 0)
+                         or (key == "attempt" and d[key] < 1)
+                         or (key == "wall_time" and not math.isfinite(d[key]))):
+            raise BadRecord(f"field {key!r} must be {what}, got {_short(d[key])}")
+    for i, st in enumerate(d.get("subtasks", [])):
+        if not (isinstance(st, dict) and _typed(st.get("name"), (str,)) and _typed(st.get("success"), (bool,))
+                and _typed(st.get("steps"), (int,))):
+            raise BadRecord(f"subtasks[{i}] must be an object with name, success and steps, got {_short(st)}")
+    try:
+        return EpisodeResult.from_dict(d)
+    except (TypeError, ValueError) as exc:  # pragma: no cover - the checks above cover the fields
+        raise BadRecord(f"not an episode record ({exc})") from None
+
+
+def _json_type(v: Any) -> str:
+    return {list: "list", str: "string", int: "number", float: "number", bool: "boolean",
+            type(None): "null"}.get(type(v), type(v).__name__)
+
+
+def _short(v: Any) -> str:
+    text = json.dumps(v) if not isinstance(v, float) or math.isfinite(v) else str(v)
+    return text if len(text) <= 40 else text[:37] + "..."
+
+
+@dataclass
+class BadLine:
+    line: int  # 1-based
+    reason: str
+    raw: bytes
+
+
+@dataclass
+class Scan:
+    """An episodes file read line by line: the valid records, the bad complete lines, a torn last line."""
+
+    records: list[EpisodeResult] = field(default_factory=list)
+    good: list[bytes] = field(default_factory=list)  # the valid lines as stored (with their newline)
+    bad: list[BadLine] = field(default_factory=list)
+    torn: bytes = b""  # bytes after the last newline (a write cut by a crash)
+
+
+def scan_results(path: Path) -> Scan:
+    scan = Scan()
+    try:
+        data = Path(path).read_bytes()
+    except FileNotFoundError:
+        return scan
+    except IsADirectoryError:
+        raise VlaBenchError(f"{path} is a directory, not a results file") from None
+    except OSError as exc:
+        raise VlaBenchError(f"cannot read {path}: {exc.strerror or exc}") from None
+    lines = data.split(b"\n")
+    scan.torn = lines.pop()  # b"" when the file ends with a newline
+    for n, raw in enumerate(lines, 1):
+        try:
+            scan.records.append(parse_record(raw))
+            scan.good.append(raw + b"\n")
+        except BadRecord as exc:
+            scan.bad.append(BadLine(n, str(exc), raw))
+    return scan
+
+
 def read_results(path: Path) -> list[EpisodeResult]:
-    """All complete records of a run (every attempt), in the order written; a torn last line is skipped."""
-    out = []
-    if not path.exists():
-        return out
-    with open(path, "rb") as f:
-        for raw in f:
-            if not raw.endswith(b"\n"):
-                break  # torn write from a crash
-            try:
-                out.append(EpisodeResult.from_dict(json.loads(raw)))
-            except (json.JSONDecodeError, TypeError):
-                continue
-    return out
+    """All valid records of a run (every attempt), in the order written; a torn last line and bad lines
+    are skipped (``scan_results`` says which)."""
+    return scan_results(path).records
 
 
 def final_results(records: list[EpisodeResult]) -> list[EpisodeResult]:
@@ -128,27 +236,82 @@ class RunStore:
     def open(cls, root: Path, manifest: dict[str, Any]) -> "RunStore":
         """Create the run directory, or reopen it for resuming after checking the config matches."""
         root = Path(root)
-        root.mkdir(parents=True, exist_ok=True)
+        _make_run_dir(root)
         store = cls(root, manifest)
         store._lock()
-        mpath = root / MANIFEST
-        if mpath.exists():
-            old = json.loads(mpath.read_text())
-            diffs = [k for k in CONFIG_KEYS if old.get(k) != manifest.get(k)]
-            if diffs:
-                lines = [f"  {k}: stored {old.get(k)!r}, now {manifest.get(k)!r}" for k in diffs]
-                store._unlock()
-                raise VlaBenchError(
-                    f"refusing to resume {root}: it was started with a different configuration:\n"
-                    + "\n".join(lines)
-                    + "\nUse another --run-name (or delete the directory) to start a new run."
-                )
-            manifest = {**old, "sessions": old.get("sessions", []) + manifest.get("sessions", [])}
-            store.manifest = manifest
-        store._write_manifest()
-        store._repair_tail()
-        store._fh = open(store.episodes_path, "a")
+        try:
+            store._resume_manifest()
+            store._write_manifest()
+            store._quarantine()
+            store._fh = open(store.episodes_path, "a")
+        except BaseException:
+            store._unlock()
+            store._lockf = None
+            raise
         return store
+
+    def _resume_manifest(self) -> None:
+        root, manifest = self.root, self.manifest
+        mpath = root / MANIFEST
+        if not mpath.exists():
+            return
+        old = read_manifest(mpath)
+        diffs = [k for k in CONFIG_KEYS if old.get(k) != manifest.get(k)]
+        if diffs:
+            lines = [f"  {k}: stored {old.get(k)!r}, now {manifest.get(k)!r}" for k in diffs]
+            raise VlaBenchError(
+                f"refusing to resume {root}: it was started with a different configuration:\n"
+                + "\n".join(lines)
+                + "\nUse another --run-name (or delete the directory) to start a new run."
+            )
+        new_label = manifest.get("label")
+        if manifest.get("label_auto"):  # the harness's own label (e.g. udvla-random-tiny) never overrides one
+            new_label = None
+            if not old.get("label"):
+                old = {**old, "label": manifest["label"], "label_auto": True}
+        if new_label is not None and new_label != old.get("label"):
+            was = f"--label {old['label']!r}" if old.get("label") else "no --label (its rows are named by the policy)"
+            raise VlaBenchError(
+                f"refusing to resume {root} with --label {new_label!r}: it was made with {was}, and a run has "
+                "one label for all its episodes. Resume without --label (or with the same one), or use another "
+                "--run-name for a run under the new label."
+            )
+        sessions = old.get("sessions", []) + manifest.get("sessions", [])
+        selections = list(old.get("selections") or [])
+        if not selections and isinstance(old.get("selection"), dict):  # a run made before selections were kept
+            selections = [{**old["selection"], "session": 1, "episodes_selected": old.get("episodes_requested")}]
+        for sel in manifest.get("selections", []):
+            selections.append({**sel, "session": len(sessions)})
+        merged = {**old, "sessions": sessions, "selections": selections}
+        if "selection" in manifest:
+            merged["selection"] = manifest["selection"]
+        if isinstance(old.get("seeds"), dict) and isinstance(manifest.get("seeds"), dict):
+            seeds = dict(old["seeds"])
+            for k, v in manifest["seeds"].items():
+                if len(seeds) >= 2000:
+                    break
+                seeds.setdefault(k, v)
+            merged["seeds"] = seeds
+        for key in ("episodes_requested", "warnings", "label"):
+            if key in manifest and key not in old:
+                merged[key] = manifest[key]
+        self.manifest = merged
+
+    def set_coverage(self, covered: int, note: str | None) -> None:
+        """What the run's episodes cover after this session's selection: ``episodes_requested`` and the note
+        the report prints when sessions selected different episodes (``note`` None: no note)."""
+        self.manifest["episodes_requested"] = covered
+        warnings = [w for w in self.manifest.get("warnings", []) if not w.startswith(COVERAGE_NOTE)]
+        if note:
+            warnings.append(note)
+        self.manifest["warnings"] = warnings
+        self._write_manifest()
+
+    def add_warning(self, text: str) -> None:
+        warnings = self.manifest.setdefault("warnings", [])
+        if text not in warnings:
+            warnings.append(text)
+            self._write_manifest()
 
     def _lock(self) -> None:
         self._lockf = open(self.root / ".lock", "w")
@@ -161,16 +324,32 @@ class RunStore:
         fcntl.flock(self._lockf, fcntl.LOCK_UN)
         self._lockf.close()
 
-    def _repair_tail(self) -> None:
+    def _quarantine(self) -> None:
+        """Move bad lines and a torn last line to the quarantine file (their episodes then run again);
+        keep every valid line byte for byte."""
         p = self.episodes_path
-        if not p.exists():
+        if p.is_dir():
+            raise VlaBenchError(f"{p} is a directory; a run keeps its results in that file. Move it away.")
+        scan = scan_results(p)
+        if not scan.bad and not scan.torn:
             return
-        data = p.read_bytes()
-        if data and not data.endswith(b"\n"):
-            cut = data.rfind(b"\n") + 1
-            with open(p, "r+b") as f:
-                f.truncate(cut)
-                os.fsync(f.fileno())
+        now = datetime.datetime.now().isoformat(timespec="seconds")
+        session = len(self.manifest.get("sessions", []))
+        entries = [(b.line, b.reason, b.raw) for b in scan.bad]
+        if scan.torn:
+            entries.append((len(scan.good) + len(scan.bad) + 1, "incomplete last line (a write cut by a crash)",
+                            scan.torn))
+        with open(self.root / QUARANTINE, "a") as f:
+            for line, reason, raw in entries:
+                f.write(json.dumps({"line": line, "reason": reason, "quarantined": now, "session": session,
+                                    "text": raw.decode("utf-8", "backslashreplace")[:500],
+                                    "raw_base64": base64.b64encode(raw).decode()}) + "\n")
+            f.flush()
+            os.fsync(f.fileno())
+        _write_atomic_bytes(p, b"".join(scan.good))
+        for b in scan.bad:
+            print(f"vla-bench: warning: {p} line {b.line}: {b.reason}; moved to {QUARANTINE}, its episode will "
+                  "be run again", file=sys.stderr)
 
     def _write_manifest(self) -> None:
         _write_atomic(self.root / MANIFEST, json.dumps(to_jsonable(self.manifest), indent=2, sort_keys=True))
@@ -207,17 +386,110 @@ class RunStore:
             self._lockf = None
 
 
+def _make_run_dir(root: Path) -> None:
+    for parent in (root, *root.parents):
+        if parent.exists():
+            if not parent.is_dir():
+                what = "the run directory" if parent == root else "a folder on the way to the run directory"
+                raise VlaBenchError(f"cannot use {root} for the run: {parent} ({what}) is a file, not a folder. "
+                                    "Pass --results-dir FOLDER (or another --run-name).")
+            break
+    try:
+        root.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        raise VlaBenchError(f"cannot create the run directory {root}: {exc.strerror or exc}. "
+                            "Pass --results-dir FOLDER where you can write.") from None
+
+
+COVERAGE_NOTE = "selections differ: "
+# Manifest fields whose type the harness relies on (checked on every read; others are kept as they are).
+_MANIFEST_TYPES = {
+    "suite": (str,), "split": (str,), "policy": (str,), "suite_ref": (str,), "label": (str, type(None)),
+    "suite_options": (dict,), "policy_config": (dict,), "protocol": (dict,), "protocol_fingerprint": (str,),
+    "deviations": (list,), "warnings": (list,), "asset_checksums": (dict,), "seeds": (dict,),
+    "episodes_requested": (int, type(None)), "selection": (dict, type(None)), "selections": (list,),
+    "sessions": (list,), "packages": (dict,), "policy_built": (dict,),
+}
+_REQUIRED = ("suite", "split", "policy")
+
+
+def _damaged(path: Path, what: str) -> VlaBenchError:
+    return VlaBenchError(
+        f"{path} is damaged: {what}. It records what the run is (suite, split, policy, protocol), so the run "
+        f"cannot be resumed or reported without it. Fix: restore it (from a backup, or the copy it came from); "
+        f"the episodes in {path.with_name(EPISODES)} are kept. Or start again under another --run-name."
+    )
+
+
+def read_manifest(path: Path) -> dict[str, Any]:
+    """The manifest of a run, checked: a VlaBenchError naming the file and the problem when damaged."""
+    path = Path(path)
+    try:
+        raw = path.read_bytes()
+    except IsADirectoryError:
+        raise _damaged(path, "it is a directory") from None
+    except OSError as exc:
+        raise VlaBenchError(f"cannot read {path}: {exc.strerror or exc}") from None
+    if not raw.strip():
+        raise _damaged(path, "it is empty")
+    try:
+        text = raw.decode("utf-8")
+    except UnicodeDecodeError as exc:
+        raise _damaged(path, f"not UTF-8 text (byte {exc.start})") from None
+    try:
+        data = json.loads(text)
+    except ValueError as exc:
+        where = f"line {exc.lineno}, column {exc.colno}: {exc.msg}" if hasattr(exc, "lineno") else str(exc)
+        raise _damaged(path, f"not valid JSON ({where})") from None
+    except RecursionError:
+        raise _damaged(path, "not valid JSON (nested too deeply)") from None
+    if not isinstance(data, dict):
+        raise _damaged(path, f"it holds a JSON {_json_type(data)}, not an object")
+    for key in _REQUIRED:
+        if key not in data:
+            raise _damaged(path, f"field {key!r} is missing")
+    for key, types in _MANIFEST_TYPES.items():
+        if key in data and not _typed(data[key], types):
+            raise _damaged(path, f"field {key!r} must be a {' or '.join(_TYPE_NAMES[t] for t in types)}, "
+                                 f"got {_short(data[key])}")
+    for key in ("deviations", "warnings"):
+        if not all(isinstance(x, str) for x in data.get(key, [])):
+            raise _damaged(path, f"field {key!r} must be a list of strings")
+    for key in ("sessions", "selections"):
+        if not all(isinstance(x, dict) for x in data.get(key, [])):
+            raise _damaged(path, f"field {key!r} must be a list of objects")
+    if data.get("protocol") is not None and not isinstance(data["protocol"].get("warnings", []), list):
+        raise _damaged(path, "field 'protocol.warnings' must be a list")
+    return data
+
+
+_TYPE_NAMES = {str: "string", dict: "object", list: "list", int: "integer", type(None): "null"}
+
+
 def load_run(root: Path) -> tuple[dict[str, Any], list[EpisodeResult]]:
+    """A run's manifest and final results, for reports. Damaged files: a VlaBenchError naming file and line."""
     root = Path(root)
+    if not root.exists():
+        raise VlaBenchError(f"run directory {root} does not exist")
+    if not root.is_dir():
+        raise VlaBenchError(f"{root} is a file, not a run directory")
     mpath = root / MANIFEST
     if not mpath.exists():
         raise VlaBenchError(f"{root} is not a vla-bench run directory (no {MANIFEST})")
-    return json.loads(mpath.read_text()), final_results(read_results(root / EPISODES))
+    manifest = read_manifest(mpath)
+    scan = scan_results(root / EPISODES)
+    if scan.bad:
+        listed = "\n".join(f"  {root / EPISODES} line {b.line}: {b.reason}" for b in scan.bad[:5])
+        more = f"\n  ... and {len(scan.bad) - 5} more" if len(scan.bad) > 5 else ""
+        raise VlaBenchError(
+            f"{len(scan.bad)} damaged line(s) in {root / EPISODES}:\n{listed}{more}\n"
+            f"A report would silently leave their episodes out. Fix: rerun the run's eval command (see "
+            f"'sessions' in {mpath}): it moves them to {QUARANTINE} and runs their episodes again."
+        )
+    return manifest, final_results(scan.records)
 
 
 def session_info() -> dict[str, Any]:
-    import datetime
-
     return {"started": datetime.datetime.now().isoformat(timespec="seconds"), "argv": redact_argv(sys.argv),
             "harness_version": __version__, "git_commit": git_commit(), "host": platform.node()}
 
