@@ -2,11 +2,13 @@
 
 The same few cheap episodes (a scripted expert, state only) go through ``runner.evaluate`` with one worker,
 two workers, one worker in reversed order, and as a resume (first episode alone, then the rest in a new
-worker). Every per-episode result (success, subtasks completed, steps, per-subtask outcome) must be equal.
+worker). Every per-episode result (success, subtasks completed, steps, per-subtask outcome, the suite's
+metrics) must be equal.
 """
 from __future__ import annotations
 
 import importlib.util
+import json
 import os
 
 import pytest
@@ -36,8 +38,9 @@ CASES = {
     "libero": pytest.param(dict(suite="libero", policy="libero-expert", split="libero_spatial", episodes=3),
                            marks=[pytest.mark.libero, pytest.mark.slow,
                                   pytest.mark.skipif(not _have("robosuite", "libero"), reason="LIBERO not installed")]),
-    # one episode of each 60-step task (the eggplant task, 120 steps, left out); successes and failures
-    "simpler": pytest.param(dict(suite="simpler", policy="simpler-expert", episodes_per_task=1, episodes=3),
+    # three layouts of one 60-step task in one env (two successes, one failure)
+    "simpler": pytest.param(dict(suite="simpler", policy="simpler-expert", tasks=["PutSpoonOnTableClothInScene-v1"],
+                                 episodes=3),
                             marks=[pytest.mark.simpler, pytest.mark.slow,
                                    pytest.mark.skipif(not _have("mani_skill"), reason="mani_skill not installed")]),
 }
@@ -62,7 +65,8 @@ def _key(records):
     for r in final_results(records):
         assert r.error is None, f"{r.episode_id}: {r.error}"
         out[r.episode_id] = (r.success, r.subtasks_completed, r.steps,
-                             [(s.name, s.success, s.steps) for s in r.subtasks])
+                             [(s.name, s.success, s.steps) for s in r.subtasks],
+                             json.dumps(r.metrics, sort_keys=True))  # e.g. SimplerEnv's first_success_step
     return out
 
 
