@@ -2,7 +2,7 @@
 
 The reference is LIBERO's own env run live here as the published loops run it: one env per task,
 ``env.seed(s)`` once, then per trial ``reset()``, ``set_init_state(init_states[k])`` and 10 no-op steps.
-Renders are 64 px on both sides to stay fast on a CPU.
+Renders are 64 px on both sides, and poses come from physics-only envs, to stay fast on a CPU.
 """
 from __future__ import annotations
 
@@ -25,7 +25,7 @@ from vla_bench.types import VlaBenchError  # noqa: E402
 SIZE = 64
 TRIALS = tuple(range(8))
 TASKS = (("libero_spatial", 0), ("libero_goal", 0))
-FRAME_TRIALS = (0, 5)
+FRAME_TRIALS = (0, 1)
 SNAP = ("body_pos", "body_quat", "xpos", "xquat", "qpos")
 
 
@@ -84,7 +84,17 @@ def published_loop(split, task_id, seed, trials, cameras=True):
 
 @pytest.fixture(scope="module")
 def official():
-    return {key: published_loop(*key, 0, TRIALS) for key in TASKS}
+    """Poses of trials 0..7 (physics-only env: cameras draw nothing and move nothing) and, from a camera env
+    run the same way, the agentview frames of trials 0 and 1."""
+    out = {}
+    for key in TASKS:
+        rows, fixtures = published_loop(*key, 0, TRIALS, cameras=False)
+        framed, _ = published_loop(*key, 0, FRAME_TRIALS, cameras=True)
+        for k in FRAME_TRIALS:
+            assert_same_layout(framed[k]["snap"], rows[k]["snap"], f"camera vs physics-only upstream env, trial {k}")
+            rows[k]["frame"] = framed[k]["frame"]
+        out[key] = (rows, fixtures)
+    return out
 
 
 @pytest.fixture(scope="module")
@@ -104,12 +114,12 @@ def assert_same_layout(ours: dict, theirs: dict, what: str) -> None:
         assert err <= 1e-9, f"{what}: {key} differs by {err:.3g}"
 
 
-def run(env, suite, split, task_id, trials, official_rows, frames=()):
+def run(env, suite, split, task_id, trials, official_rows, frames=False):
     for k in trials:
         obs = env.reset(spec_of(suite, split, task_id, k))
         assert_same_layout(snapshot(env._env.env), official_rows[k]["snap"], f"{split} task {task_id} trial {k}")
         assert np.allclose(obs.state["object_state"], official_rows[k]["object_state"], rtol=0, atol=1e-9)
-        if k in frames:
+        if frames:
             assert np.array_equal(obs.images["agentview"], official_rows[k]["frame"]), f"trial {k} frame"
 
 
@@ -120,7 +130,7 @@ def test_the_reference_has_a_layout_per_trial(official, split, task_id):
     first = rows[0]["snap"]["body_pos"][fixtures]
     for k in TRIALS[1:]:
         assert np.max(np.abs(rows[k]["snap"]["body_pos"][fixtures] - first)) > 1e-3, k
-    assert not np.array_equal(rows[0]["frame"], rows[5]["frame"])
+    assert not np.array_equal(rows[0]["frame"], rows[1]["frame"])
 
 
 @pytest.mark.parametrize("split,task_id", TASKS)
@@ -129,24 +139,24 @@ def test_one_env_in_order_then_in_reverse_matches_the_published_loop(official, s
     plan = R.plan_for(split, task_id, 0)
     for k in TRIALS:  # the replayed RNG states are the published loop's, bit for bit
         assert plan.matches(k, rows[k]["rng"]), k
-    env = suite64.make_env(EnvConfig(cameras=("agentview",)))
+    env = suite64.make_env(EnvConfig(cameras=()))
     try:
-        run(env, suite64, split, task_id, TRIALS, rows, frames=FRAME_TRIALS)
-        run(env, suite64, split, task_id, TRIALS[::-1], rows, frames=FRAME_TRIALS)
+        run(env, suite64, split, task_id, TRIALS, rows)
+        run(env, suite64, split, task_id, TRIALS[::-1], rows)
     finally:
         env.close()
 
 
 @pytest.mark.parametrize("split,task_id", TASKS)
-def test_two_workers_in_any_order_match_the_published_loop(official, suite64, split, task_id):
+def test_two_workers_match_the_published_loop_frames_included(official, suite64, split, task_id):
     rows, _ = official[(split, task_id)]
     a = suite64.make_env(EnvConfig(cameras=("agentview",)))
-    b = suite64.make_env(EnvConfig(cameras=("agentview",)))
+    b = suite64.make_env(EnvConfig(cameras=()))
     try:
-        run(b, suite64, split, task_id, (7, 1), rows, frames=(7,))  # a worker that starts late in the task
+        run(b, suite64, split, task_id, (7,), rows)  # a worker that starts late in the task
         R._MEMO.clear()  # the other worker is another process: it reads the disk cache
-        run(a, suite64, split, task_id, (4, 0, 6), rows, frames=(0,))
-        run(b, suite64, split, task_id, (2, 5), rows)
+        run(a, suite64, split, task_id, FRAME_TRIALS[::-1], rows, frames=True)
+        run(b, suite64, split, task_id, (3,), rows)
     finally:
         a.close()
         b.close()
