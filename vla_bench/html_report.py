@@ -397,8 +397,11 @@ def gallery_selection(results: list[EpisodeResult], failures: int, successes: in
 
 
 def _chain_html(e: EpisodeResult, spec: Any) -> str:
-    chain = list(e.metrics.get("chain") or [s.name for s in e.subtasks] or (getattr(spec, "subtasks", ()) or ()))
+    spec_chain = list(getattr(spec, "subtasks", ()) or ())
+    chain = list(e.metrics.get("chain") or [s.name for s in e.subtasks] or spec_chain)
     instr = list(getattr(spec, "instructions", ()) or ())
+    if spec_chain and chain[: len(spec_chain)] != spec_chain[: len(chain)]:
+        instr = []  # the stored episode is not the suite's episode of that id (another suite version): no text
     if len(chain) <= 1:
         text = instr[0] if instr else (chain[0] if chain else e.task)
         return f'<div class="instr">&ldquo;{esc(text)}&rdquo;</div>'
@@ -457,19 +460,23 @@ def gallery_html(run: Run, opts: HtmlOptions, out_dir: Path, stats: HtmlStats, e
 
 
 def _fill_videos(doc: str, embed: list, opts: HtmlOptions, stats: HtmlStats) -> str:
+    """Every video linked by relative path, then embedded instead, in gallery order, while the file stays
+    within the budget (exact: sizes are counted in bytes of the final text)."""
     budget = int(opts.budget_mb * MB)
-    size = len(doc.encode())
-    for path, rel, slot in embed:
-        src = None
+    links = ["/".join(esc(part) for part in Path(rel).parts) for _, rel, _ in embed]
+    size = len(doc.encode()) + sum(len(link.encode()) - len(slot) for link, (_, _, slot) in zip(links, embed))
+    for (path, _, slot), link in zip(embed, links):
+        src = link
         if opts.embed_videos:
             n = path.stat().st_size
-            if size + 4 * ((n + 2) // 3) + 64 <= budget:
+            extra = len("data:video/mp4;base64,") + 4 * ((n + 2) // 3) - len(link.encode())
+            if size + extra <= budget:
                 src = "data:video/mp4;base64," + base64.b64encode(path.read_bytes()).decode()
-                size += len(src)
-                stats.videos_embedded += 1
-        if src is None:
-            src = "/".join(esc(part) for part in Path(rel).parts)
+                size += extra
+        if src is link:
             stats.videos_linked += 1
+        else:
+            stats.videos_embedded += 1
         doc = doc.replace(slot, src, 1)
     return doc
 
@@ -541,7 +548,7 @@ def build_html(runs: list[Run], out_path: Path, opts: HtmlOptions = HtmlOptions(
     data = to_json(all_tables, runs)
     title = "vla-bench report: " + ", ".join(f"{s} ({len(rs)} run{'s' if len(rs) > 1 else ''})"
                                              for s, rs in by_suite.items())
-    budget_note = (f'<p class="small" id="size-note">Size budget {opts.budget_mb:g} MB: plots and poster frames are '
+    budget_note = (f'<p class="small" id="size-note">Size budget {opts.budget_mb:.3g} MB: plots and poster frames are '
                    f"inline; videos are embedded while the file stays under the budget, the others are linked by "
                    f"path relative to this file (keep the run folders beside it).</p>")
     doc = page(title, budget_note + "".join(body), nav, data)
