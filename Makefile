@@ -21,7 +21,7 @@ endif
 
 help:
 	@echo "make eval [SUITE=calvin|libero|simpler] [POLICY=...] [EPISODES=3] [WORKERS=1] [ARGS='...']"
-	@echo "make test | make bench | make bench-decoding | make report RUNS='results/...'"
+	@echo "make test | make bench | make bench-decoding | make report [RUNS='results/...'] (results/report/report.html)"
 
 $(VENV)/bin/activate:
 	@command -v $(PYTHON_BIN) >/dev/null || { echo "need $(PYTHON_BIN) (Python 3.11)"; exit 1; }
@@ -39,9 +39,10 @@ install-%: $(VENV)/.stamp-%
 
 install: install-all
 
-# System packages (Mesa for CPU rendering); each suite's script is idempotent and quick when done.
+# System packages (Mesa for CPU rendering; Chromium for the HTML report's browser test); each script is
+# idempotent and quick when done.
 system:
-	@for s in suites/*/setup_system.sh; do [ -f "$$s" ] && bash "$$s" || exit 1; done
+	@for s in suites/*/setup_system.sh tests/setup_chromium.sh; do [ -f "$$s" ] && bash "$$s" || exit 1; done
 
 assets-%: install-%
 	@$(VENV)/bin/vla-bench assets show $* | grep -q "^$*: found" || $(VENV)/bin/vla-bench assets fetch $*
@@ -66,8 +67,12 @@ bench: install-all system
 bench-decoding: install-udvla
 	$(PY) benchmarks/bench_decoding.py
 
+# Every run under results/ (a folder with a manifest.json), or RUNS='...': results/report/report.html (one
+# self-contained file: tables, plots, episode gallery) beside report.md/.json/.csv.
+REPORT_RUNS = $(or $(RUNS),$(patsubst %/manifest.json,%,$(wildcard results/*/manifest.json)))
 report: install-calvin
-	$(VENV)/bin/vla-bench report $(or $(RUNS),$(wildcard results/*/)) --reference
+	@if [ -z "$(strip $(REPORT_RUNS))" ]; then echo "no runs under results/: run make eval first"; exit 1; fi
+	$(VENV)/bin/vla-bench report $(REPORT_RUNS) --reference --format html --out results/report
 
 clean:
 	rm -rf $(VENV) *.egg-info .pytest_cache
