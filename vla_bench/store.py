@@ -348,8 +348,8 @@ class RunStore:
             os.fsync(f.fileno())
         _write_atomic_bytes(p, b"".join(scan.good))
         for b in scan.bad:
-            print(f"vla-bench: warning: {p} line {b.line}: {b.reason}; moved to {QUARANTINE}, its episode will "
-                  "be run again", file=sys.stderr)
+            print(f"vla-bench: warning: {p} line {b.line}: {b.reason}; moved to {QUARANTINE} (the episode it "
+                  "recorded runs again)", file=sys.stderr)
 
     def _write_manifest(self) -> None:
         _write_atomic(self.root / MANIFEST, json.dumps(to_jsonable(self.manifest), indent=2, sort_keys=True))
