@@ -13,7 +13,8 @@ from vla_bench.types import EpisodeResult
 
 
 def binary_run(root, outcomes, tasks=None, **kw):
-    res = [EpisodeResult(f"e{i:03d}", i, (tasks or ["t"])[i % len(tasks or ["t"])], bool(s)) for i, s in enumerate(outcomes)]
+    tasks = tasks or ["t"]
+    res = [EpisodeResult(f"e{i:03d}", i, tasks[i % len(tasks)], bool(s)) for i, s in enumerate(outcomes)]
     return fake_run(root, "libero", "libero_goal", kw.pop("policy", "p"), res, fingerprint=kw.pop("fingerprint", "fp"),
                     **kw)
 

@@ -9,7 +9,6 @@ full-page screenshot (``report.png`` in the test's tmp dir). Chromium comes from
 """
 import base64
 import json
-import os
 import re
 import shutil
 import subprocess

@@ -100,7 +100,8 @@ def test_libero_and_simpler_json(tmp_path, capsys):
     assert doc["tables"] == ["libero", "libero_per_task", "simpler", "simpler_grasp"]
     assert {r["suite"] for r in doc["runs"]} == {"libero", "simpler"}
     lib = doc["libero"]["data"][0]
-    assert lib["Spatial"]["value"] == pytest.approx(0.8) and lib["Average"]["of"] == ["Spatial", "Object", "Goal", "Long"]
+    assert lib["Spatial"]["value"] == pytest.approx(0.8)
+    assert lib["Average"]["of"] == ["Spatial", "Object", "Goal", "Long"]
     four = [lib[c]["value"] for c in ("Spatial", "Object", "Goal", "Long")]
     assert lib["Average"]["interval"] is None and math.isclose(lib["Average"]["value"], sum(four) / 4)
     grasp = doc["simpler_grasp"]["data"][0]

@@ -158,7 +158,8 @@ def _protocol_diff(a: dict, b: dict) -> list[str]:
 def check_comparable(a: Run, b: Run) -> None:
     """Refuse, saying why, to compare runs of different suites or protocols."""
     if a.suite != b.suite:
-        raise VlaBenchError(f"refusing to compare runs of different suites: {a.path} is {a.suite}, {b.path} is {b.suite}")
+        raise VlaBenchError(f"refusing to compare runs of different suites: {a.path} is {a.suite}, "
+                            f"{b.path} is {b.suite}")
     fa, fb = a.manifest.get("protocol_fingerprint"), b.manifest.get("protocol_fingerprint")
     if not fa or not fb:
         missing = a.path if not fa else b.path

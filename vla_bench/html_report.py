@@ -17,7 +17,6 @@ import base64
 import datetime
 import html
 import io
-import json
 import os
 from collections import defaultdict
 from dataclasses import dataclass, field
@@ -68,7 +67,8 @@ position:sticky;top:0;z-index:2}nav a{margin-right:14px}main{padding:8px 24px 40
 h2{border-bottom:2px solid #263238;padding-bottom:4px;margin-top:32px}h3{margin:22px 0 8px}
 table{border-collapse:collapse;margin:6px 0;font-variant-numeric:tabular-nums}
 th,td{border:1px solid var(--line);padding:3px 8px;text-align:right;white-space:nowrap}
-th{background:#eceff1}td:first-child,th:first-child,td.txt{text-align:left}tr.published td{color:#555;background:var(--bg)}
+th{background:#eceff1}td:first-child,th:first-child,td.txt{text-align:left}
+tr.published td{color:#555;background:var(--bg)}
 tr.published td:first-child{font-style:italic}.ci{color:var(--mut);font-size:11px;margin-left:4px}
 .scroll{overflow-x:auto}.notes{margin:4px 0 10px 0;padding-left:18px;color:#444;font-size:13px}
 .notes li.warn{color:#a15c00}.notes li.error{color:var(--bad)}figure.plot{margin:10px 0;display:inline-block;
@@ -383,7 +383,8 @@ def poster(path: Path, width: int = 280) -> str | None:
 def episode_specs(run: Run) -> dict[str, Any]:
     """The run's episode specs (instructions) if its suite is installed and lists them cheaply; else {}."""
     try:
-        suite = registry.make_suite(run.manifest.get("suite_ref") or run.suite, **(run.manifest.get("suite_options") or {}))
+        options = run.manifest.get("suite_options") or {}
+        suite = registry.make_suite(run.manifest.get("suite_ref") or run.suite, **options)
         return {s.episode_id: s for s in suite.episodes(run.manifest["split"])}
     except Exception:
         return {}
@@ -439,11 +440,11 @@ def gallery_html(run: Run, opts: HtmlOptions, out_dir: Path, stats: HtmlStats, e
             rel = os.path.relpath(path.resolve(), out_dir.resolve())
             slot = f"@@VIDEO{len(embed)}@@"
             embed.append((path, rel, slot))
-            media = (f'<video controls preload="none" loading="lazy" playsinline'
+            media = ('<video controls preload="none" loading="lazy" playsinline'
                      + (f' poster="{post}"' if post else "")
                      + f'><source src="{slot}" type="video/mp4">your browser cannot play mp4</video>')
-        err = f'<div class="small">error: {esc((e.error or "").strip().splitlines()[0][:300] if e.error else "")}</div>' \
-            if e.error else ""
+        first = (e.error or "").strip().splitlines()[:1]
+        err = f'<div class="small">error: {esc(first[0][:300])}</div>' if first else ""
         cards.append(f'<div class="card {o}" data-episode="{esc(e.episode_id)}">{media}'
                      f'<div><span class="id">{esc(e.episode_id)}</span> <span class="badge {o}">{o}</span> '
                      f'<span class="small">{esc(e.task)} &middot; {e.steps} steps</span></div>'
@@ -494,7 +495,7 @@ def _errors_html(runs: list[Run], limit: int = 30) -> str:
             if len(rows) < limit:
                 first = (e.error.strip().splitlines() or [""])[0][:300]
                 rows.append(f"<tr><td>{esc(r.path.name)}</td><td>{esc(e.episode_id)}</td><td>{esc(e.task)}</td>"
-                            f"<td>{e.attempt}</td><td style=\"text-align:left;white-space:normal\">{esc(first)}</td></tr>")
+                            f'<td>{e.attempt}</td><td class="txt" style="white-space:normal">{esc(first)}</td></tr>')
     if not total:
         return ""
     more = f"<p class=\"small\">{total - len(rows)} more errored episodes not listed.</p>" if total > len(rows) else ""
@@ -517,12 +518,13 @@ def _runs_html(runs: list[Run]) -> str:
             f"<th>errors</th><th>deviations</th></tr></thead><tbody>{''.join(rows)}</tbody></table></div>")
 
 
-def build_html(runs: list[Run], out_path: Path, opts: HtmlOptions = HtmlOptions()) -> tuple[str, HtmlStats]:
+def build_html(runs: list[Run], out_path: Path, opts: HtmlOptions | None = None) -> tuple[str, HtmlStats]:
     """The page for ``runs``, as it will be written to ``out_path`` (linked videos are relative to it)."""
     from vla_bench.types import VlaBenchError
 
     if not runs:
         raise VlaBenchError("no run directories given")
+    opts = opts or HtmlOptions()
     out_dir = Path(out_path).parent
     stats = HtmlStats()
     by_suite: dict[str, list[Run]] = defaultdict(list)
@@ -557,7 +559,7 @@ def build_html(runs: list[Run], out_path: Path, opts: HtmlOptions = HtmlOptions(
     return doc, stats
 
 
-def write_html(runs: list[Run], out_path: Path, opts: HtmlOptions = HtmlOptions()) -> tuple[Path, HtmlStats]:
+def write_html(runs: list[Run], out_path: Path, opts: HtmlOptions | None = None) -> tuple[Path, HtmlStats]:
     out_path = Path(out_path)
     out_path.parent.mkdir(parents=True, exist_ok=True)
     doc, stats = build_html(runs, out_path, opts)
