@@ -260,7 +260,9 @@ def notes(c: Comparison) -> list[str]:
     devs = c.a.manifest.get("deviations") or []
     if devs:
         out.append("Both runs deviate from the official protocol in the same way: " + "; ".join(devs))
-    out.append("Per-task p-values are not adjusted for multiple comparisons.")
+    out.append("Per-task p-values are not adjusted for multiple comparisons. With few discordant pairs the "
+               "Newcombe interval can exclude 0 while the exact McNemar p is above 0.05: the exact test is the "
+               "conservative one.")
     if c.chain:
         out.append(f"Bootstrap: {BOOTSTRAP_RESAMPLES} paired resamples, seed {BOOTSTRAP_SEED}.")
     return out

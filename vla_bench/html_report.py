@@ -531,6 +531,7 @@ def build_html(runs: list[Run], out_path: Path, opts: HtmlOptions | None = None)
     for r in runs:
         by_suite[r.suite].append(r)
     body, nav, all_tables, embed = [_runs_html(runs)], [("runs", "Runs")], [], []
+    number = {id(r): i for i, r in enumerate(runs)}
     for suite, rs in by_suite.items():
         layout = layout_of(rs[0])
         tables = suite_tables(layout, rs, opts.reference, opts.ci)
@@ -544,7 +545,7 @@ def build_html(runs: list[Run], out_path: Path, opts: HtmlOptions | None = None)
             part.append(f"<h3>{esc(t.title or t.name)}</h3>{table_html(t)}{notes_html(t.notes)}")
         part.append(f'<h3>Plots</h3><div class="plots">{suite_plots(layout, rs, tables, stats)}</div>')
         part.append(_errors_html(rs))
-        part += [gallery_html(r, opts, out_dir, stats, embed, runs.index(r)) for r in rs]
+        part += [gallery_html(r, opts, out_dir, stats, embed, number[id(r)]) for r in rs]
         part.append("</section>")
         body.append("".join(part))
     data = to_json(all_tables, runs)
