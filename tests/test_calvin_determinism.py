@@ -16,6 +16,7 @@ os.environ.setdefault("VLA_BENCH_ASSETS", os.path.join(os.path.dirname(__file__)
 from vla_bench.registry import make_policy, make_suite  # noqa: E402
 from vla_bench.suite import EnvConfig  # noqa: E402
 from vla_bench.suites.calvin.sim import CalvinSim  # noqa: E402
+from vla_bench.types import VlaBenchError  # noqa: E402
 
 from test_calvin_env import ACTIONS, REF_SHA  # noqa: E402  (spec §7.4: fresh-process reset + 40 actions)
 
@@ -111,24 +112,31 @@ def test_official_fresh_process_reference_after_other_episodes(suite, episodes):
         env.close()
 
 
-def test_images_after_a_rebuild_equal_a_fresh_sim(episodes):
+@pytest.mark.parametrize("renderer", ["tiny", "egl"])
+def test_images_after_a_rebuild_equal_a_fresh_sim(episodes, renderer):
     act = np.array([0.5, 0, -0.5, 0, 0, 0.3, -1.0])
     spec = episodes[1]
 
     def frames(sim):
         out = [sim.reset(spec.init_state["robot_obs"], spec.init_state["scene_obs"])["rgb_obs"]]
+        out.append({k: sim.render(k[4:])[0] for k in out[0]})  # the same state again: must not change
         out += [sim.step(act)["rgb_obs"] for _ in range(3)]
         return out
 
-    a = CalvinSim("D", cameras=("static", "gripper"))
-    b = CalvinSim("D", cameras=("static", "gripper"))
+    try:
+        a = CalvinSim("D", cameras=("static", "gripper"), renderer=renderer)
+    except VlaBenchError as exc:  # no libEGL here
+        pytest.skip(str(exc))
+    b = CalvinSim("D", cameras=("static", "gripper"), renderer=renderer)
     try:
         b.reset(episodes[0].init_state["robot_obs"], episodes[0].init_state["scene_obs"])
         for _ in range(5):
             b.step(-act, render=False)
-        for fa, fb in zip(frames(a), frames(b)):
-            assert fa.keys() == fb.keys() == {"rgb_static", "rgb_gripper"}
-            assert all(np.array_equal(fa[k], fb[k]) for k in fa)
+        fa, fb = frames(a), frames(b)
+        assert all(np.array_equal(fa[0][k], fa[1][k]) for k in fa[0]), "first frame of a client is not steady"
+        for x, y in zip(fa, fb):
+            assert x.keys() == y.keys() == {"rgb_static", "rgb_gripper"}
+            assert all(np.array_equal(x[k], y[k]) for k in x)
     finally:
         a.close()
         b.close()

@@ -108,6 +108,12 @@ class CalvinSim:
         else:
             self.p = BulletClient(connection_mode=pb.DIRECT)
         self._build_world()
+        if self.renderer == "egl":
+            # The EGL plugin's first image in a client differs from every later one of the same state (measured:
+            # ~20% of pixels, shading). One throwaway frame per camera makes every episode's first frame, the
+            # first episode's included, the steady image a rebuilt world gives (TinyRenderer has no such effect).
+            for c in self.cameras:
+                self.render(c)
 
     def _build_world(self) -> None:
         """Spec §1 steps 2-7 on the connected client. Called again by a fresh-physics reset: resetSimulation
