@@ -9,4 +9,5 @@ for pkg, folder in ROOTS.items():
 
 # The published reference rows (vla_bench/reference/*.csv) are package data: a non-editable install has them.
 setup(packages=packages, package_dir=ROOTS, include_package_data=True,
-      package_data={"vla_bench": ["reference/*.csv", "reference/README.md"]})
+      package_data={"vla_bench": ["reference/*.csv", "reference/README.md"],
+                    **{f"vla_bench.suites.{s}": ["*.manifest.json"] for s in ("calvin", "simpler", "libero")}})

@@ -87,7 +87,7 @@ def test_protocol_constants(suite):
         assert c["hard_reset"] is True
         assert c["versions"]["robosuite"] == "1.4.0"
         assert p.deviations == () and p.version == "libero-trialk-2" and p.control_hz == 20
-        assert len(p.asset_checksums) == 20 and "missing" not in p.asset_checksums.values()
+        assert len(p.asset_checksums) == 21 and "missing" not in p.asset_checksums.values()
     assert suite.protocol("libero_90").constants["max_steps"] == 400
 
 

@@ -7,12 +7,14 @@ the driver (``runner.evaluate``) is the only writer of the run.
 """
 from __future__ import annotations
 
+import os
 import signal
 import sys
+import tempfile
 import time
 import traceback
 from collections import deque
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from typing import Any, Callable, Protocol
 
 from vla_bench.episode import Job, Worker, retryable
@@ -37,7 +39,7 @@ class InProcessBackend:
 
     def run(self, job: Job, episodes: list[EpisodeSpec], on_result: OnResult,
             on_ready: OnReady | None = None, attempts: dict[str, int] | None = None) -> None:
-        if job.service_addresses:
+        if job.policy_workers:
             raise VlaBenchError("--policy-workers needs env worker processes (--workers 1 or more)")
         if job.episode_timeout:
             raise VlaBenchError("--episode-timeout needs worker processes (--workers 1 or more): an episode "
@@ -98,8 +100,6 @@ def _worker_main(job: Job, conn, index: int = 0) -> None:
 def _quiet_stdout() -> None:
     """Simulators print banners straight to file descriptor 1 (PyBullet's build time, argv[0]=...), which
     would overwrite the driver's progress bar: a worker's fd 1 goes to /dev/null; its warnings use stderr."""
-    import os
-
     try:
         sys.stdout.flush()
         devnull = os.open(os.devnull, os.O_WRONLY)
@@ -119,8 +119,6 @@ class _Services:
         self.restarts = 0
 
     def start(self, i: int, on_ready: OnReady | None) -> None:
-        import os
-
         from vla_bench.service import ServiceConfig, serve_forever
 
         job = self.job
@@ -218,6 +216,11 @@ class LocalBackend:
         from multiprocessing.connection import wait
 
         ctx = mp.get_context("spawn")
+        sockets = tempfile.TemporaryDirectory(prefix="vla-bench-") if job.policy_workers else None
+        if sockets is not None:  # the services listen on Unix sockets only this user can reach
+            job = replace(job, service_addresses=tuple(os.path.join(sockets.name, f"policy{i}.sock")
+                                                        for i in range(job.policy_workers)),
+                          service_authkey=os.urandom(16))
         attempts = attempts or {}
         queue = deque((s, attempts.get(s.episode_id, 1)) for s in episodes)
         slots: list[_Slot] = []
@@ -324,6 +327,8 @@ class LocalBackend:
                     s.proc.kill()
                     s.proc.join(2)
             services.stop()
+            if sockets is not None:
+                sockets.cleanup()
 
 
 def make_backend(name: str, workers: int, ray_address: str | None = None) -> Backend:

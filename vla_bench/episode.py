@@ -36,7 +36,9 @@ class Job:
     image_size: int | None = None
     max_attempts: int = 2
     episode_timeout: float | None = None
-    # Served policy: env workers talk to these service sockets (worker i to service i mod n).
+    # Served policy: ``policy_workers`` services batch the requests of all env workers; the local backend
+    # sets the socket addresses (worker i talks to service i mod n).
+    policy_workers: int = 0
     service_addresses: tuple[str, ...] = ()
     service_authkey: bytes = b""
     max_batch: int = 8
@@ -154,18 +156,25 @@ def run_episode(env, policy, spec: EpisodeSpec, job: Job, attempt: int = 1,
     return result
 
 
+INFRA_ERRORS = ("service", "node_lost")  # the machine failed, not the policy: two more tries
+
+
 def retryable(result: EpisodeResult, max_attempts: int) -> bool:
-    return (result.error is not None and result.metrics.get("error_kind") != "action"
-            and result.attempt < max_attempts)
+    kind = result.metrics.get("error_kind")
+    if result.error is None or kind == "action":
+        return False
+    return result.attempt < max_attempts + (2 if kind in INFRA_ERRORS else 0)
 
 
 class Worker:
     """One process's suite, env and policy. Policy first: it decides cameras and privileged access."""
 
-    def __init__(self, job: Job, index: int = 0):
+    def __init__(self, job: Job, index: int = 0, policy=None):
         self.job = job
         self.suite = registry.make_suite(job.suite, **job.suite_options)
-        if job.service_addresses:
+        if policy is not None:
+            self.policy = policy
+        elif job.service_addresses:
             from vla_bench.service import ServedPolicy
 
             address = job.service_addresses[index % len(job.service_addresses)]

@@ -7,8 +7,6 @@ episode, whatever backend ran it.
 """
 from __future__ import annotations
 
-import os
-import tempfile
 import sys
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -16,7 +14,7 @@ from typing import Any, Iterable
 
 from vla_bench import registry
 from vla_bench.backends import Backend, make_backend
-from vla_bench.episode import Job, retryable
+from vla_bench.episode import INFRA_ERRORS, Job, retryable
 from vla_bench.suite import check_split
 from vla_bench.types import EpisodeResult, EpisodeSpec, VlaBenchError
 
@@ -161,17 +159,13 @@ def evaluate(cfg: EvalConfig, backend: Backend | None = None) -> Path:
     suite, split, episodes, protocol, manifest, run_dir = prepare(cfg)
     store = RunStore.open(run_dir, manifest)
     _record_coverage(store, suite, split, episodes)
-    sockets = tempfile.TemporaryDirectory(prefix="vla-bench-") if cfg.policy_workers else None
     try:
         job = Job(suite=cfg.suite, suite_options=cfg.suite_options, policy=cfg.policy,
                   policy_options=cfg.policy_options,
                   reset_policy_each_subtask=protocol.reset_policy_each_subtask,
                   video_dir=str(run_dir / "videos") if cfg.video else None,
                   video_fps=protocol.control_hz, episode_timeout=cfg.episode_timeout,
-                  service_addresses=tuple(os.path.join(sockets.name, f"policy{i}.sock")
-                                          for i in range(cfg.policy_workers)) if sockets else (),
-                  service_authkey=os.urandom(16) if sockets else b"",
-                  max_batch=cfg.max_batch, max_wait_ms=cfg.max_wait_ms)
+                  policy_workers=cfg.policy_workers, max_batch=cfg.max_batch, max_wait_ms=cfg.max_wait_ms)
         records = store.records()
         done, attempts = {}, {}
         for r in records:
@@ -198,8 +192,6 @@ def evaluate(cfg: EvalConfig, backend: Backend | None = None) -> Path:
         progress.close()
     finally:
         store.close()
-        if sockets is not None:
-            sockets.cleanup()
     return run_dir
 
 
@@ -221,7 +213,7 @@ class _SameFailureGuard:
         kinds = {r.metrics.get("error_kind") for r in self.seen}
         keys = {(r.error.split(":", 1)[0], r.error.rsplit("(at ", 1)[-1] if "(at " in r.error else "")
                 for r in self.seen}
-        if len(keys) == 1 and not kinds & {"crash", "service"}:
+        if len(keys) == 1 and not kinds & {"crash", *INFRA_ERRORS}:
             raise VlaBenchError(
                 f"stopping: the first {self.FIRST} episodes all failed the same way, so the policy cannot "
                 f"run here:\n  {self.seen[-1].error}\nFinished episodes are saved; fix the policy and rerun "

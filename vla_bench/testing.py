@@ -184,7 +184,8 @@ class BadActionPolicy(BasePolicy):
 
 # ------------------------------------------------------------------------------------------ contract checks
 
-SIMULATOR_MODULES = ("pybullet", "mujoco", "robosuite", "libero", "mani_skill", "sapien", "torch")
+# (LIBERO's `libero.libero.benchmark` task map is metadata: numpy and yaml, no simulator)
+SIMULATOR_MODULES = ("pybullet", "mujoco", "robosuite", "mani_skill", "sapien", "torch")
 
 
 def check_suite(suite: Suite, split: str | None = None, max_episodes: int = 3) -> list[EpisodeSpec]:

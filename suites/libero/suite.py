@@ -5,6 +5,7 @@ from typing import Any
 
 from vla_bench.suite import Column, EnvConfig, ReportLayout, Table, check_split
 from vla_bench.types import EpisodeSpec, EvalProtocol, VlaBenchError
+from vla_bench.suites.libero import assets as libero_assets
 from vla_bench.suites.libero import protocol as P
 from vla_bench.suites.libero import tasks as T
 
@@ -98,7 +99,8 @@ class LiberoSuite:
 
     def protocol(self, split: str | None = None) -> EvalProtocol:
         split = check_split(self, split)
-        return P.make_protocol(split, self._options, T.checksums(split), tuple(self.tasks(split)))
+        checksums = {**T.checksums(split), **libero_assets.protocol_checksums()}
+        return P.make_protocol(split, self._options, checksums, tuple(self.tasks(split)))
 
     def make_env(self, config: EnvConfig | None = None):
         from vla_bench.suites.libero.env import LiberoEnv
