@@ -8,7 +8,8 @@ iterates every block to its fixed point (so its output is the greedy AR output).
 process the whole 817-position window; their forwards are counted as they run.
 
 Per decoder: sequential forwards per call (the prefix prefill included for cached decoders), median seconds
-per call over ``--calls`` calls (``--warmup`` untimed calls first), tokens/s as the paper counts them (JD3P
+per call over up to ``--calls`` calls (none started after ``--row-budget`` seconds; ``--warmup`` untimed
+calls first), tokens/s as the paper counts them (JD3P
 and ID: 817 positions; AR, Jacobi: tokens up to and including EOA) and at equal work (the common output,
 785 positions, for every decoder), the ratio of AR's forwards to the decoder's and of AR's wall time to the
 decoder's, and peak memory (CUDA: torch's peak allocation during the call; CPU: rise of the process's peak
@@ -16,7 +17,8 @@ RSS during the call, which shows only what exceeds the earlier rows' peak).
 Rows: batch 1 for every decoder and a sweep over JD3P's T; batch B (``--batch``) for JD3P, whose batched
 decoder runs one forward per step for B observations (tokens/s counts all B; "AR time" for B observations
 is B sequential AR calls: AR/Jacobi have no batched form here). The batched released loop (no cache) runs on
-CUDA, on CPU only with ``--released-batch``. ``--threads`` repeats the table per CPU thread count.
+CUDA, on CPU only with ``--released-batch``. ``--threads`` repeats the table per CPU thread count (the
+later counts run AR, JD3P at ``--steps`` and the batch rows unless ``--all-rows-per-thread``).
 
     python benchmarks/bench_decoding.py                               # CPU, small model, a few minutes
     python benchmarks/bench_decoding.py --device cuda --size released  # GPU: Emu3 8B shape, random bf16 weights
@@ -92,12 +94,13 @@ def prefixes(lay: TokenLayout, n: int) -> list[torch.Tensor]:
     return out
 
 
-def measure(fn, calls: int, device: str, warmup: int = 0):
-    """fn() -> (n_forwards, n_paper_tokens). Returns medians: seconds, forwards, paper tokens; peak MB."""
+def measure(fn, calls: int, device: str, warmup: int = 0, budget_s: float = float("inf")):
+    """fn() -> (n_forwards, n_paper_tokens). Up to ``calls`` timed calls, stopping early once ``budget_s``
+    seconds are spent (at least one). Returns medians: seconds, forwards, paper tokens; peak MB; calls run."""
     for _ in range(warmup):
         fn()
     secs, fws, toks, peaks = [], [], [], []
-    for _ in range(calls):
+    while len(secs) < calls and (not secs or sum(secs) < budget_s):
         base = _rss_kb("VmRSS")
         _reset_peak(device)
         t0 = time.perf_counter()
@@ -107,7 +110,7 @@ def measure(fn, calls: int, device: str, warmup: int = 0):
         fws.append(fw)
         toks.append(tok)
         peaks.append(_peak_mb(device, base))
-    return statistics.median(secs), statistics.median(fws), statistics.median(toks), max(peaks)
+    return statistics.median(secs), statistics.median(fws), statistics.median(toks), max(peaks), len(secs)
 
 
 def main() -> None:
@@ -118,6 +121,11 @@ def main() -> None:
     ap.add_argument("--dtype", default=None, help="float32 (CPU default) or bfloat16 (CUDA default)")
     ap.add_argument("--calls", type=int, default=3, help="timed calls per row (median)")
     ap.add_argument("--warmup", type=int, default=0, help="untimed calls per row before the timed ones")
+    ap.add_argument("--row-budget", type=float, default=15.0,
+                    help="seconds per row after which no further timed call starts (at least one runs)")
+    ap.add_argument("--all-rows-per-thread", action="store_true",
+                    help="every row at every thread count (default: thread counts after the first run only AR, "
+                         "JD3P at T=--steps and the batch rows)")
     ap.add_argument("--threads", default="1,2", help="comma list of CPU thread counts")
     ap.add_argument("--batch", type=int, default=8, help="batch size of the batched JD3P rows (0: none)")
     ap.add_argument("--sweep", default="8,16,32,72", help="JD3P step counts T (prefix-cached rows)")
@@ -178,26 +186,26 @@ def main() -> None:
             return ctx.forwards + (1 if cache else 0), L * B
         return run
 
-    rows = []
+    rows = []  # (name, mask rule, batch, fn, core: also run at the later thread counts)
     if "ar" not in skip:
-        rows.append((f"AR (KV cache, greedy, EOA after {args.actions} actions)", "causal", 1, ar))
+        rows.append((f"AR (KV cache, greedy, EOA after {args.actions} actions)", "causal", 1, ar, True))
     if "jacobi" not in skip:
         rows.append((f"Jacobi (block {args.jacobi_block}, to fixed point, EOA after {args.actions} actions)",
-                     "causal", 1, jacobi))
+                     "causal", 1, jacobi, False))
     if "id" not in skip:
-        rows.append((f"ID ({id_img}+{id_act} steps, prefix KV cache)", "token_level", 1, idd))
+        rows.append((f"ID ({id_img}+{id_act} steps, prefix KV cache)", "token_level", 1, idd, False))
     if "sweep" not in skip:
         for T in sweep:
-            rows.append((f"JD3P (T={T}, prefix KV cache)", "token_level", 1, jd3p(T)))
+            rows.append((f"JD3P (T={T}, prefix KV cache)", "token_level", 1, jd3p(T), T == args.steps))
     if "released" not in skip:
         rows.append((f"JD3P released loop (T={args.steps}, no cache)", "released", 1,
-                     jd3p(args.steps, "released", False, "released")))
+                     jd3p(args.steps, "released", False, "released"), True))
     if args.batch > 1 and "batch" not in skip:
         rows.append((f"JD3P (T={args.steps}, prefix KV cache), batch {args.batch}", "token_level", args.batch,
-                     jd3p_batch(args.steps, args.batch)))
+                     jd3p_batch(args.steps, args.batch), True))
         if (cuda or args.released_batch) and "released" not in skip:
             rows.append((f"JD3P released loop (T={args.steps}, no cache), batch {args.batch}", "released",
-                         args.batch, jd3p_batch(args.steps, args.batch, "released", False, "released")))
+                         args.batch, jd3p_batch(args.steps, args.batch, "released", False, "released"), True))
 
     where = torch.cuda.get_device_name() if cuda else "CPU"
     print(f"UD-VLA decoding on {where}, size {args.size}: Emu3 text model {bb.lm.config.num_hidden_layers} layers x "
@@ -207,22 +215,24 @@ def main() -> None:
     print(f"Window {L} positions (image {boa}, action {L - boa}); prefix {len(pre[0])} tokens; equal-work output "
           f"{equal} positions (image + BOA + {args.actions} actions + EOA).\n")
     with torch.no_grad():
-        for nt in threads:
+        for ti, nt in enumerate(threads):
             if not cuda:
                 torch.set_num_threads(nt)
             print(f"### {nt} thread(s)\n" if not cuda else "")
-            print("| decoder | mask | batch | forwards / call | s / call | tokens/s (paper count) | "
+            print("| decoder | mask | batch | forwards / call | s / call | calls | tokens/s (paper count) | "
                   "tokens/s (equal work) | AR forwards / forwards | AR time / time | peak MB |")
-            print("|---|---|---:|---:|---:|---:|---:|---:|---:|---:|")
+            print("|---|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|")
             ar_ref = None
-            for name, rule, B, fn in rows:
-                s, fw, tok, peak = measure(fn, args.calls, args.device, args.warmup)
+            for name, rule, B, fn, core in rows:
+                if ti > 0 and not core and not args.all_rows_per_thread:
+                    continue
+                s, fw, tok, peak, n = measure(fn, args.calls, args.device, args.warmup, args.row_budget)
                 if ar_ref is None and name.startswith("AR"):
                     ar_ref = (fw, s)
                 fr = f"{ar_ref[0] / fw:.1f}x" if ar_ref else "-"
                 # batch rows: AR's time for B observations is B sequential calls
                 tr = f"{ar_ref[1] * B / s:.2f}x" if ar_ref else "-"
-                print(f"| {name} | {rule} | {B} | {fw:.0f} | {s:.3f} | {tok / s:.1f} | {equal * B / s:.1f} | {fr} "
+                print(f"| {name} | {rule} | {B} | {fw:.0f} | {s:.3f} | {n} | {tok / s:.1f} | {equal * B / s:.1f} | {fr} "
                       f"| {tr} | {peak:.0f} |", flush=True)
             print()
     print(PAPER)
