@@ -36,11 +36,14 @@ class ProbePolicy(BasePolicy):
     def __init__(self):
         self.resets = 0
         self.episodes = []
+        self.specs = []
 
     def reset(self, episode, action_spec):
         super().reset(episode, action_spec)
         self.resets += 1
-        self.episodes.append(episode.episode_id)
+        self.calls = 0  # per-episode state: each connection's session has its own
+        self.episodes.append(episode.episode_id)  # (lists made in __init__: shared by all sessions)
+        self.specs.append(action_spec)
 
     def act(self, obs):
         if "boom" in obs.instruction:
@@ -53,6 +56,9 @@ class ProbePolicy(BasePolicy):
         first = next(iter(obs.images.values())) if obs.images else np.zeros(1)
         row = np.zeros(dim)
         row[:6] = [obs.step, len(obs.instruction), self.resets, first.mean(), np.sum(obs.proprio), dim][:dim]
+        if dim > 6:
+            row[6] = self.calls
+        self.calls += 1
         return np.stack([row, row + 1, row + 2])
 
 
@@ -83,7 +89,8 @@ def test_openpi_client_drives_our_server(server):
     assert (plen, resets, img_mean, psum, dim) == (len("pick up the bowl"), 1, 3.0, 28.0, 7)
     assert out["server_timing"]["infer_ms"] >= 0 and "prev_total_ms" not in out["server_timing"]
     out = client.infer({**_openpi_obs(), "reset": True})
-    assert out["actions"][0, 2] == 2 and "prev_total_ms" in out["server_timing"]
+    # a reset starts a new session: a fresh copy of the per-episode state, reset once
+    assert out["actions"][0, 2] == 1 and out["actions"][0, 6] == 0 and "prev_total_ms" in out["server_timing"]
     assert server.probe.episodes[-1].startswith("c")  # synthetic episode for a plain openpi client
 
 
@@ -151,7 +158,7 @@ def test_healthz_and_api_key():
         h = http.client.HTTPConnection("127.0.0.1", srv.port, timeout=5)
         h.request("GET", "/healthz")
         r = h.getresponse()
-        assert r.status == 200 and r.read() == b"OK\n"
+        assert r.status == 200 and r.read().startswith(b"OK")
         with pytest.raises(RemotePolicyError, match="HTTP 401"):
             RemotePolicy(srv.url, connect_timeout=5)
         with pytest.raises(RemotePolicyError, match="HTTP 401"):
@@ -161,7 +168,7 @@ def test_healthz_and_api_key():
                 WebsocketClientPolicy(srv.url, api_key="wrong")
             assert WebsocketClientPolicy(srv.url, api_key="s3cret").infer(_openpi_obs())["actions"].shape == (3, 7)
         policy = RemotePolicy(srv.url, api_key="s3cret", connect_timeout=5)
-        assert policy.config()["api_key"] == "***"
+        assert policy.config()["api_key"] == "<set>"
         obs = Observation(images={"cam": np.zeros((8, 8, 3), np.uint8)}, proprio=np.ones(2), instruction="hi")
         assert policy.act(obs).shape == (3, 7)
     finally:
@@ -178,7 +185,7 @@ def test_our_client_native_layout_and_episode_control(server):
     assert policy.server_metadata["model"] == "probe"
     spec = ActionSpec(dim=6, low=(-1,) * 6, high=(1,) * 6)
     policy.reset(_episode(), spec)
-    assert server.probe.episodes == ["ep7"] and server.probe.action_spec == spec
+    assert server.probe.episodes == ["ep7"] and server.probe.specs[-1] == spec
     obs = Observation(images={"front": np.full((64, 32, 3), 200, np.uint8)}, proprio=np.array([1.0, 2.0]),
                       instruction="stack", step=4, state={"scene": np.zeros(3)})
     actions = policy.act(obs)
@@ -203,16 +210,23 @@ def test_openpi_layout_from_our_client_with_explicit_map(server):
     assert row[3] == 50 and row[4] == 8 and row[1] == 3
 
 
-def test_interleaved_clients_get_their_own_reset(server):
+def test_interleaved_clients_keep_their_own_sessions(server):
     a, b = RemotePolicy(server.url), RemotePolicy(server.url)
-    spec = ActionSpec(dim=6, low=(-1,) * 6, high=(1,) * 6)
+    spec = ActionSpec(dim=7, low=(-1,) * 7, high=(1,) * 7)
     a.reset(_episode("A"), spec)
     b.reset(_episode("B"), spec)
     obs = Observation(images={}, proprio=np.zeros(1), instruction="x")
-    a.act(obs)  # the policy was last reset for B: the server resets it for A again
-    assert server.probe.episodes == ["A", "B", "A"]
-    a.act(obs)
-    assert server.probe.episodes == ["A", "B", "A"]
+    seen = [(name, p.act(obs)[0, 6]) for name, p in (("a", a), ("b", b), ("a", a), ("a", a), ("b", b))]
+    assert seen == [("a", 0), ("b", 0), ("a", 1), ("a", 2), ("b", 1)]  # no client resets another's episode
+    assert server.probe.episodes == ["A", "B"]
+
+
+@needs_openpi
+def test_two_openpi_clients_see_their_own_state(server):
+    one, two = WebsocketClientPolicy(server.url), WebsocketClientPolicy(server.url)
+    calls = [(k, c.infer(_openpi_obs())["actions"][0, 6]) for k, c in
+             (("one", one), ("two", two), ("one", one), ("two", two), ("two", two), ("one", one))]
+    assert calls == [("one", 0), ("two", 0), ("one", 1), ("two", 1), ("two", 2), ("one", 2)]
 
 
 def test_timeout_raises_a_clear_error_then_recovers(server):

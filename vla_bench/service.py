@@ -92,7 +92,15 @@ class Batcher:
 
     def run(self) -> list[tuple[Any, int, str, Any]]:
         """Run one batch; returns (reply_to, req, kind, payload) with kind 'action' or 'error'."""
+        return self.compute(self.take())
+
+    def take(self) -> list:
+        """The next batch, removed from the queue (call from the thread that submits)."""
         batch, self.pending = self.pending[: self.max_batch], self.pending[self.max_batch:]
+        return batch
+
+    def compute(self, batch: list) -> list[tuple[Any, int, str, Any]]:
+        """One ``act_batch`` over ``batch`` (may run on another thread than ``submit``)."""
         known = [p for p in batch if p[2] in self.sessions]
         out = [(p[0], p[1], "error", ("episode", f"no session {p[2]!r} (reset it first)"))
                for p in batch if p[2] not in self.sessions]

@@ -3,12 +3,18 @@
 ``serve(policy, host="127.0.0.1", port=8000)`` blocks; ``PolicyServer(...).start()`` runs it in a background
 thread (tests, benchmarks). CLI: ``vla-bench serve --policy NAME [--policy-arg k=v ...]``.
 
-One policy object serves every client. Policy calls run one at a time on a worker thread, so the event
-loop keeps answering ``/healthz``, pings and other clients while a model computes. The policy is reset for
-a connection (``episode_start``, the first observation of a plain openpi client, ``"reset": True``) and
-again whenever another connection used it in between, so interleaved clients never share episode state.
-Any error (bad frame, wrong-shaped observation, policy exception, invalid action) is sent to that client
-as a text frame and its connection is closed with code 1011; the server goes on.
+One policy object serves every client, each connection through its own ``Session`` (so a stateful policy
+keeps every client's history apart, and no client's call resets another's episode). Observations from all
+connections are batched (``--max-batch``, ``--max-wait-ms``) into one ``act_batch`` call on a worker thread,
+so the event loop keeps answering ``/healthz``, pings and other clients while a model computes. A client that
+times out drops its connection, so a late reply is never read as the answer to a later request.
+
+Limits: frames over ``max_frame_mb`` (default 16 MB: four 640x480 camera images and change) are refused
+and the connection closed (1009); at most ``max_queue`` frames are buffered per connection. Any error (bad
+frame, wrong-shaped observation, policy exception, invalid action) is sent to that client as a one-line
+text frame and its connection is closed with code 1011; the traceback goes to the server log only. Log
+lines carry a timestamp and the client address, refused keys included. ``/healthz`` answers 503 when a
+policy call has been running longer than ``hung_after`` seconds, with the age of the last successful call.
 """
 from __future__ import annotations
 
@@ -26,6 +32,8 @@ import time
 import traceback
 from typing import Any
 
+from vla_bench.policy import Session, as_policy
+from vla_bench.service import Batcher
 from vla_bench.types import ActionSpec, EpisodeSpec, VlaBenchError
 
 from . import protocol as P
@@ -36,21 +44,36 @@ log = logging.getLogger("vla_bench.remote.server")
 class _Connection:
     ids = itertools.count(1)
 
-    def __init__(self, default_spec: ActionSpec):
+    def __init__(self, default_spec: ActionSpec, address: Any = None):
         self.id = next(self.ids)
+        self.address = address
         self.episode: EpisodeSpec | None = None
         self.action_spec = default_spec
         self.episodes = 0
-        self.pending_reset = True
+        self.session: Session | None = None
         self.prev_total_ms: float | None = None
+
+    @property
+    def sid(self) -> str:
+        return f"c{self.id}"
 
 
 class PolicyServer:
     def __init__(self, policy: Any, host: str = "127.0.0.1", port: int = 8000, api_key: str | None = None,
                  metadata: dict[str, Any] | None = None, action_spec: ActionSpec | None = None,
-                 obs_map: dict[str, str] | None = None, announce: bool = False):
+                 obs_map: dict[str, str] | None = None, announce: bool = False, max_batch: int = 8,
+                 max_wait_ms: float = 2.0, max_frame_mb: float = 16.0, max_queue: int = 4,
+                 hung_after: float = 300.0):
         self.announce = announce
+        policy = as_policy(policy, getattr(policy, "name", type(policy).__name__))
         self.policy, self.host, self.port, self.api_key = policy, host, port, api_key or None
+        if max_frame_mb <= 0:
+            raise VlaBenchError(f"--max-frame-mb must be positive, got {max_frame_mb}")
+        self.max_size, self.max_queue, self.hung_after = int(max_frame_mb * (1 << 20)), max_queue, hung_after
+        self.batcher = Batcher(policy, max_batch, max_wait_ms)
+        self._drain_task: asyncio.Task | None = None
+        self._busy_since: float | None = None
+        self._last_ok: float | None = None
         self.action_spec = action_spec or P.LIBERO_ACTION_SPEC
         self.obs_map = dict(P.OPENPI_LIBERO_TO_OBS, **(obs_map or {}))
         for target in self.obs_map.values():
@@ -68,7 +91,6 @@ class PolicyServer:
         })
         self._metadata_frame = P.packb(self.metadata)
         self._executor = concurrent.futures.ThreadPoolExecutor(1, thread_name_prefix="policy")
-        self._owner: _Connection | None = None
         self._loop: asyncio.AbstractEventLoop | None = None
         self._stop: asyncio.Event | None = None
         self._thread: threading.Thread | None = None
@@ -104,7 +126,8 @@ class PolicyServer:
         self._loop, self._stop = asyncio.get_running_loop(), asyncio.Event()
         try:
             server = await ws_server.serve(self._handler, self.host, self.port, compression=None,
-                                           max_size=None, process_request=self._process_request)
+                                           max_size=self.max_size, max_queue=self.max_queue,
+                                           process_request=self._process_request)
         except OSError as exc:
             self._error = exc
             self._ready.set()
@@ -122,10 +145,17 @@ class PolicyServer:
     # ------------------------------------------------------------------ HTTP side
     def _process_request(self, connection, request):
         if request.path == "/healthz":
-            return connection.respond(http.HTTPStatus.OK, "OK\n")
+            now = time.monotonic()
+            last = "never" if self._last_ok is None else f"{now - self._last_ok:.1f} s ago"
+            if self._busy_since is not None and now - self._busy_since > self.hung_after:
+                return connection.respond(http.HTTPStatus.SERVICE_UNAVAILABLE,
+                                          f"HUNG: a policy call has run for {now - self._busy_since:.0f} s; "
+                                          f"last successful call {last}\n")
+            return connection.respond(http.HTTPStatus.OK, f"OK; last successful call {last}\n")
         if self.api_key is not None:
             given = request.headers.get("Authorization", "")
             if not hmac.compare_digest(given.encode(), f"Api-Key {self.api_key}".encode()):
+                log.warning("refused %s: missing or wrong API key (401)", connection.remote_address)
                 return connection.respond(http.HTTPStatus.UNAUTHORIZED, "missing or wrong API key\n")
         return None
 
@@ -133,7 +163,7 @@ class PolicyServer:
     async def _handler(self, websocket) -> None:
         import websockets
 
-        conn = _Connection(self.action_spec)
+        conn = _Connection(self.action_spec, websocket.remote_address)
         log.info("connection %d from %s opened", conn.id, websocket.remote_address)
         try:
             await websocket.send(self._metadata_frame)
@@ -143,19 +173,20 @@ class PolicyServer:
                 reply = await self._answer(conn, frame)
                 await websocket.send(reply)
                 conn.prev_total_ms = (time.monotonic() - start) * 1000
-        except websockets.ConnectionClosed:
-            log.info("connection %d closed", conn.id)
+        except websockets.ConnectionClosed as exc:
+            log.info("connection %d from %s closed (%s)", conn.id, conn.address, exc.rcvd or "no close frame")
         except Exception as exc:  # this client only: tell it why, close 1011, keep serving the others
             message = _describe(exc)
-            log.warning("connection %d: %s", conn.id, message.splitlines()[0])
+            log.warning("connection %d from %s: %s", conn.id, conn.address, message)
+            if not isinstance(exc, VlaBenchError):
+                log.warning("%s", "".join(traceback.format_exception(exc)))
             try:
                 await websocket.send(message)
                 await websocket.close(code=1011, reason="internal error; message in previous frame")
             except websockets.ConnectionClosed:
                 pass
         finally:
-            if self._owner is conn:
-                self._owner = None
+            self._end_session(conn)
 
     async def _answer(self, conn: _Connection, frame: Any) -> bytes:
         if isinstance(frame, str):
@@ -168,20 +199,55 @@ class PolicyServer:
             ack = await loop.run_in_executor(self._executor, self._control, conn, msg)
             return P.packb({P.ACK: ack})
         obs = P.observation_from_wire(msg, self.obs_map)
-        reset = bool(msg.get("reset", False))
         t0 = time.monotonic()
-        actions = await loop.run_in_executor(self._executor, self._act, conn, obs, reset)
+        if bool(msg.get("reset", False)) or conn.session is None:
+            conn.episode = self._synthetic_episode(conn, obs.instruction)
+            await loop.run_in_executor(self._executor, self._start_session, conn)
+        fut = loop.create_future()
+        self.batcher.submit(fut, 0, conn.sid, obs)
+        if self._drain_task is None or self._drain_task.done():
+            self._drain_task = asyncio.ensure_future(self._drain())
+        kind, payload = await fut
+        if kind == "error":
+            raise RuntimeError(payload[1])
+        actions = conn.action_spec.validate(payload)
         timing = {"infer_ms": (time.monotonic() - t0) * 1000}
         if conn.prev_total_ms is not None:
             timing["prev_total_ms"] = conn.prev_total_ms
         return P.packb({"actions": actions, "server_timing": timing})
 
-    # ------------------------------------------------------------------ policy calls (worker thread)
+    async def _drain(self) -> None:
+        """Run batches while requests wait: one ``act_batch`` at a time on the worker thread."""
+        loop = asyncio.get_running_loop()
+        while self.batcher.pending:
+            due = self.batcher.due(time.monotonic())
+            if due:
+                await asyncio.sleep(due)
+                continue
+            batch = self.batcher.take()
+            self._busy_since = time.monotonic()
+            try:
+                replies = await loop.run_in_executor(self._executor, self.batcher.compute, batch)
+            finally:
+                self._busy_since = None
+            if any(kind == "action" for _, _, kind, _ in replies):
+                self._last_ok = time.monotonic()
+            for fut, _, kind, payload in replies:
+                if not fut.done():
+                    fut.set_result((kind, payload))
+
+    # ------------------------------------------------------------------ sessions
     def _control(self, conn: _Connection, msg: dict) -> str:
         kind = msg[P.CTRL]
         if kind == "episode_start":
             if msg.get("action_spec") is not None:
-                conn.action_spec = P.action_spec_from_dict(msg["action_spec"])
+                if not isinstance(msg["action_spec"], dict):
+                    raise P.ProtocolError("episode_start: action_spec must be a map "
+                                          f"(dim, low, high, ...), got {type(msg['action_spec']).__name__}")
+                try:
+                    conn.action_spec = P.action_spec_from_dict(msg["action_spec"])
+                except (TypeError, ValueError, KeyError) as exc:
+                    raise P.ProtocolError(f"episode_start: bad action_spec: {exc}") from None
             episode = msg.get("episode")
             if isinstance(episode, dict):
                 try:
@@ -191,7 +257,7 @@ class PolicyServer:
             else:
                 conn.episode = self._synthetic_episode(conn, str(msg.get("__task__", "")),
                                                        str(msg.get("__episode_id__", "")))
-            self._reset(conn)
+            self._start_session(conn)
             return "episode_start"
         if kind == "episode_end":
             return "episode_end"
@@ -202,30 +268,36 @@ class PolicyServer:
         return EpisodeSpec(suite="remote", split="remote", episode_id=episode_id or f"c{conn.id}-{conn.episodes}",
                            index=conn.episodes - 1, task=task, subtasks=(task,), seed=0, instructions=(task,))
 
-    def _reset(self, conn: _Connection) -> None:
-        self.policy.reset(conn.episode, conn.action_spec)
-        self._owner, conn.pending_reset = conn, False
+    def _start_session(self, conn: _Connection) -> None:
+        """A new episode for this connection only (worker thread): its own session, reset once."""
+        session = Session(conn.sid, conn.episode, conn.action_spec)
+        self.policy.reset(session)
+        conn.session = session
+        self.batcher.sessions[conn.sid] = session
 
-    def _act(self, conn: _Connection, obs, reset: bool):
-        if reset or conn.episode is None:
-            conn.episode = self._synthetic_episode(conn, obs.instruction)
-            conn.pending_reset = True
-        if conn.pending_reset or self._owner is not conn:
-            self._reset(conn)
-        return conn.action_spec.validate(self.policy.act(obs))
+    def _end_session(self, conn: _Connection) -> None:
+        if conn.session is not None:
+            self.batcher.sessions.pop(conn.sid, None)
+            self.batcher.pending = [p for p in self.batcher.pending if p[2] != conn.sid]
+            try:
+                self.policy.end(conn.session)
+            except Exception:
+                pass
+            conn.session = None
 
 
 def _describe(exc: BaseException) -> str:
+    """One line for the client; the traceback (paths of this machine) stays in the server's log."""
     if isinstance(exc, VlaBenchError):  # bad input or bad action: the message says it all
-        return f"{type(exc).__name__}: {exc}"
-    return "policy error:\n" + "".join(traceback.format_exception(exc))
+        return f"{type(exc).__name__}: {exc}".splitlines()[0]
+    return f"policy error: {type(exc).__name__}: {exc}".splitlines()[0]
 
 
 def serve(policy: Any, host: str = "127.0.0.1", port: int = 8000, api_key: str | None = None,
           metadata: dict[str, Any] | None = None, action_spec: ActionSpec | None = None,
-          obs_map: dict[str, str] | None = None) -> None:
+          obs_map: dict[str, str] | None = None, **limits: Any) -> None:
     """Serve ``policy`` until interrupted. Prints ``serving <policy> on ws://host:port`` once bound."""
-    server = PolicyServer(policy, host, port, api_key, metadata, action_spec, obs_map, announce=True)
+    server = PolicyServer(policy, host, port, api_key, metadata, action_spec, obs_map, announce=True, **limits)
     _warn_if_exposed(host, server.api_key)
     try:
         server.serve_forever()
@@ -259,14 +331,13 @@ def add_serve_arguments(parser: argparse.ArgumentParser) -> argparse.ArgumentPar
                         help="map an openpi observation key, e.g. observation/image=images/rgb_static")
     parser.add_argument("--metadata", action="append", default=[], metavar="K=V",
                         help="extra entry of the metadata sent on connect (repeatable)")
-    return parser
-
-
-def add_serve_command(subparsers) -> argparse.ArgumentParser:
-    """Register ``serve`` on an argparse subparsers object; the parser's ``func`` is ``serve_main``."""
-    parser = subparsers.add_parser("serve", help="serve a policy over the openpi WebSocket protocol")
-    add_serve_arguments(parser)
-    parser.set_defaults(func=serve_main)
+    parser.add_argument("--max-batch", type=int, default=8, help="largest batch across connections (default 8)")
+    parser.add_argument("--max-wait-ms", type=float, default=2.0,
+                        help="longest a request waits for other connections' requests (default 2 ms)")
+    parser.add_argument("--max-frame-mb", type=float, default=16.0,
+                        help="largest frame accepted, in MB (default 16: four 640x480 images and change)")
+    parser.add_argument("--hung-after", type=float, default=300.0,
+                        help="/healthz reports the policy hung when one call runs longer (seconds)")
     return parser
 
 
@@ -286,7 +357,12 @@ def serve_main(args: argparse.Namespace) -> int:
             raise VlaBenchError(f"bad --obs-key {item!r}: write it as WIRE_KEY=TARGET, e.g. "
                                 "observation/image=images/agentview")
         obs_map[wire] = target
-    serve(policy, args.host, args.port, args.api_key, parse_options(args.metadata, "--metadata"), spec, obs_map)
+    if not 0 <= args.port <= 65535:
+        raise VlaBenchError(f"--port must be in 0..65535, got {args.port}")
+    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(levelname)s %(name)s: %(message)s")
+    serve(policy, args.host, args.port, args.api_key, parse_options(args.metadata, "--metadata"), spec, obs_map,
+          max_batch=args.max_batch, max_wait_ms=args.max_wait_ms, max_frame_mb=args.max_frame_mb,
+          hung_after=args.hung_after)
     return 0
 
 
