@@ -76,5 +76,5 @@ def test_registered_and_module_path_policies():
     assert type(registry.make_policy("vla_bench.adapters.baselines:ZeroPolicy")).__name__ == "ZeroPolicy"
     with pytest.raises(VlaBenchError, match="has no attribute 'Nope'"):
         registry.make_policy("vla_bench.adapters.baselines:Nope")
-    with pytest.raises(VlaBenchError, match="not installed"):
+    with pytest.raises(VlaBenchError, match="no module named 'no_such_pkg'"):
         registry.make_policy("no_such_pkg.mod:Policy")
