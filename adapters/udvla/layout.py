@@ -5,7 +5,7 @@ All ids derive from a base S (the first special id, PAD) and a codebook size K w
 """
 from __future__ import annotations
 
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass
 
 from vla_bench.types import VlaBenchError
 
