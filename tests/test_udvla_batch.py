@@ -126,3 +126,39 @@ def test_released_size_builds_on_meta():
     n = sum(p.numel() for p in lm.parameters())
     assert lay.vocab_size == 184622 and 8.4e9 < n < 8.6e9
     assert tuple(lm.lm_head.weight.shape) == (184622, 4096)
+
+
+def test_sessions_of_one_udvla_policy_batch_through_act_many_and_equal_separate_calls():
+    """Four concurrent episodes, one model: the PerSession adapter's act_batch runs one batched decode
+    (act_many) and each session gets what its own call gives; each keeps its own last window."""
+    from vla_bench.policy import Session, as_policy
+
+    spec = ActionSpec(dim=7, low=(-1.0,) * 7, high=(1.0,) * 7, gripper_index=6, binary_gripper=True)
+    base = make_policy("udvla", suite="calvin", steps=4, dtype="float64", temperature=0.0)
+    served = as_policy(base, "udvla")
+    rng = np.random.default_rng(7)
+    obs = [_obs(rng, t) for t in ("open the drawer", "lift the red block", "push the button", "")]
+    sessions = []
+    for i in range(4):
+        ep = EpisodeSpec(suite="calvin", split="D", episode_id=str(i), index=i, task="t", subtasks=("t",), seed=0)
+        s = Session.start(ep, spec, f"s{i}:")
+        served.reset(s)
+        sessions.append(s)
+    calls = []
+    orig = type(base).generate_batch
+
+    def counting(self, prefixes):
+        calls.append(len(prefixes))
+        return orig(self, prefixes)
+
+    type(base).generate_batch = counting
+    try:
+        many = served.act_batch(sessions, obs)
+    finally:
+        type(base).generate_batch = orig
+    assert calls == [4]
+    for s, o, a in zip(sessions, obs, many):
+        alone = served.act_batch([s], [o])[0]
+        assert np.array_equal(a, alone)
+    windows = [s.state["policy"].last_window for s in sessions]
+    assert not all(np.array_equal(windows[0], w) for w in windows[1:])

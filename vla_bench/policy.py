@@ -13,7 +13,8 @@ Two ways to write a policy:
   state on ``self`` (the README example; the scripted experts). ``as_policy`` serves it through
   ``PerSession``, which gives each session a shallow copy of the object: the copies share the model, and
   each owns the attributes its ``reset``/``act`` assign (so assign per-episode state in ``reset``; do not
-  mutate a container created in ``__init__``).
+  mutate a container created in ``__init__``). Such a class batches by offering a static
+  ``act_many(copies, observations)``: one forward pass over several episodes' copies (UD-VLA does).
 """
 from __future__ import annotations
 
@@ -150,6 +151,15 @@ class PerSession(SessionPolicy):
 
     def act(self, session: Session, obs: Observation) -> np.ndarray:
         return session.state["policy"].act(obs)
+
+    def act_batch(self, sessions: list[Session], observations: list[Observation]) -> list[np.ndarray]:
+        """One call for many episodes when the class offers it: ``act_many(copies, observations)``, a
+        static method that runs one forward pass over several episodes' copies (they share the model)."""
+        copies = [s.state["policy"] for s in sessions]
+        many = getattr(type(self.inner), "act_many", None)
+        if many is not None and len(copies) > 1:
+            return list(many(copies, observations))
+        return [c.act(o) for c, o in zip(copies, observations)]
 
     def config(self) -> dict[str, Any]:
         fn = getattr(self.inner, "config", None)

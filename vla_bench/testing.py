@@ -307,3 +307,25 @@ class BatchingToyExpert(SessionPolicy):
             d = obs.privileged["goal"] - obs.privileged["xy"]
             out.append(np.concatenate([np.clip(d / 0.25, -1, 1), [1.0]]))
         return out
+
+
+class SyntheticModel(SessionPolicy):
+    """A stand-in for a big model: each ``act_batch`` of B observations sleeps ``base_ms + per_item_ms * B``
+    (no CPU) and returns no-op actions. For measuring batching, not for scores."""
+
+    name = "synthetic"
+    cameras = ()
+
+    def __init__(self, base_ms: float = 50.0, per_item_ms: float = 2.0, chunk: int = 1):
+        self.base_ms, self.per_item_ms, self.chunk = base_ms, per_item_ms, chunk
+
+    def act_batch(self, sessions, observations):
+        if self.base_ms or self.per_item_ms:
+            time.sleep((self.base_ms + self.per_item_ms * len(sessions)) / 1000.0)
+        out = []
+        for s in sessions:
+            a = np.zeros((self.chunk, s.action_spec.dim))
+            if s.action_spec.gripper_index is not None:
+                a[:, s.action_spec.gripper_index] = s.action_spec.gripper_open
+            out.append(a)
+        return out
