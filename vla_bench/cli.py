@@ -268,8 +268,17 @@ COMMANDS = {"eval": _cmd_eval, "report": _cmd_report, "list": _cmd_list, "assets
             "serve": _cmd_serve, "compare": _cmd_compare}
 
 
+def _sigterm_as_interrupt(signum, frame) -> None:
+    raise KeyboardInterrupt  # a scheduler's SIGTERM ends a run like Ctrl-C: record kept, resume hint
+
+
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
+    import signal
+    import threading
+
+    if threading.current_thread() is threading.main_thread():
+        signal.signal(signal.SIGTERM, _sigterm_as_interrupt)
     try:
         return COMMANDS[args.command](args)
     except VlaBenchError as exc:

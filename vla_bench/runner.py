@@ -187,9 +187,11 @@ def evaluate(cfg: EvalConfig, backend: Backend | None = None) -> Path:
             if final:
                 guard.check(result)
 
-        if todo:
-            backend.run(job, todo, on_result, store.record_policy, attempts)
-        progress.close()
+        try:
+            if todo:
+                backend.run(job, todo, on_result, store.record_policy, attempts)
+        finally:
+            progress.close()  # also on Ctrl-C/SIGTERM, so the message that follows starts on its own line
     finally:
         store.close()
     return run_dir
@@ -235,7 +237,7 @@ class _Progress:
 
     def update(self, result: EpisodeResult, final: bool) -> None:
         if result.error:
-            self.errors += 1
+            self.errors += final  # the report counts errored episodes, not attempts
             msg = f"episode {result.episode_id} attempt {result.attempt}: {result.error}"
             (self.bar.write if self.bar else print)(("retrying " if not final else "error in ") + msg)
         if not final:
