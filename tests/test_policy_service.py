@@ -114,3 +114,41 @@ def test_policy_workers_need_worker_processes(tmp_path):
     with pytest.raises(VlaBenchError, match="needs env worker processes"):
         evaluate(EvalConfig(suite=TOY, policy=POLICY, workers=0, policy_workers=1, results_dir=str(tmp_path),
                             progress=False))
+
+
+def test_a_policy_server_gone_for_good_stops_the_run_and_lost_episodes_are_not_failures(tmp_path):
+    from vla_bench.adapters.remote.server import PolicyServer
+    from vla_bench.report import build_tables, load_runs
+    from vla_bench.testing import ToyExpert
+    from vla_bench.types import VlaBenchError
+
+    srv = PolicyServer(ToyExpert(), port=0).start()
+    url = srv.url
+    marker = tmp_path / "stop"
+
+    cfg = EvalConfig(suite=TOY, policy="remote", suite_options={"num_episodes": 12}, workers=0,
+                     policy_options={"url": url, "reconnect_timeout": 0.5, "timeout": 2}, results_dir=str(tmp_path),
+                     run_name="r", progress=False)
+    from vla_bench import runner
+
+    orig = runner._SameFailureGuard.check
+
+    def check(self, result):  # the server goes away for good once two episodes are recorded
+        if result.error is None and not marker.exists() and len([1 for line in open(tmp_path / "r" / "episodes.jsonl")]) >= 2:
+            marker.touch()
+            srv.stop()
+        orig(self, result)
+
+    runner._SameFailureGuard.check = check
+    try:
+        with pytest.raises(VlaBenchError, match="lost to infrastructure"):
+            evaluate(cfg)
+    finally:
+        runner._SameFailureGuard.check = orig
+    rows = [json.loads(line) for line in open(tmp_path / "r" / "episodes.jsonl")]
+    ok = [r for r in rows if r["error"] is None]
+    lost = [r for r in rows if r["error"]]
+    assert len(ok) >= 2 and lost and all(r["metrics"]["error_kind"] == "service" for r in lost)
+    table = build_tables(load_runs([tmp_path / "r"]))[0]
+    assert table.frame.iloc[0]["N"] == len({r["episode_id"] for r in ok})  # lost episodes are not counted
+    assert any("lost to infrastructure" in n for n in table.notes)

@@ -17,6 +17,7 @@ import pandas as pd
 
 from vla_bench import registry
 from vla_bench.metrics import Rate, chain_metrics, flag_rate, per_task, success_rate
+from vla_bench.episode import INFRA_ERRORS
 from vla_bench.store import load_run
 from vla_bench.suite import Column, ReportLayout, default_layout
 from vla_bench.suite import Table as TableLayout
@@ -92,8 +93,13 @@ def _merge(runs: list[Run]) -> dict[tuple[str, str], list[EpisodeResult]]:
         for r in rs:
             for e in r.results:
                 merged[e.episode_id] = e
-        out[k] = sorted(merged.values(), key=lambda e: e.index)
+        # an episode lost to infrastructure (policy service or Ray node gone) says nothing about the policy
+        out[k] = sorted((e for e in merged.values() if not _lost(e)), key=lambda e: e.index)
     return out
+
+
+def _lost(e: EpisodeResult) -> bool:
+    return e.error is not None and e.metrics.get("error_kind") in INFRA_ERRORS
 
 
 def _rate_cell(rate: Rate | None, pct: bool, ci: bool) -> tuple[str, dict | None]:
@@ -229,9 +235,13 @@ def _run_notes(runs: list[Run]) -> list[str]:
         devs = r.manifest.get("deviations") or []
         if devs:
             notes.append(f"{r.label} ({r.path.name}): deviations from the official protocol: " + "; ".join(devs))
-        errors = sum(e.error is not None for e in r.results)
+        lost = sum(_lost(e) for e in r.results)
+        errors = sum(e.error is not None for e in r.results) - lost
         if errors:
             notes.append(f"{r.label} ({r.path.name}): {errors} episode(s) ended in an error and count as failures")
+        if lost:
+            notes.append(f"{r.label} ({r.path.name}): {lost} episode(s) were lost to infrastructure (policy "
+                         "service or node gone) and are not counted; rerun with --retry-errors")
         req = r.manifest.get("episodes_requested")
         if req is not None and len(r.results) < req:
             notes.append(f"{r.label} ({r.path.name}): incomplete, {len(r.results)} of {req} episodes finished")

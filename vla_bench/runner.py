@@ -205,8 +205,18 @@ class _SameFailureGuard:
 
     def __init__(self) -> None:
         self.seen: list[EpisodeResult] = []
+        self.outage = 0
+
+    OUTAGE = 3  # consecutive episodes lost to infrastructure (a policy server gone for good)
 
     def check(self, result: EpisodeResult) -> None:
+        lost = result.error is not None and result.metrics.get("error_kind") in INFRA_ERRORS
+        self.outage = self.outage + 1 if lost else 0
+        if self.outage >= self.OUTAGE:
+            raise VlaBenchError(
+                f"stopping: the last {self.outage} episodes were lost to infrastructure, not the policy:\n  "
+                f"{result.error}\nFinished episodes are saved; when the policy server or cluster is back, "
+                "rerun the same command (add --retry-errors to rerun the lost ones).")
         if len(self.seen) >= self.FIRST:
             return
         self.seen.append(result)

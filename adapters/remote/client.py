@@ -37,6 +37,12 @@ class RemotePolicyError(VlaBenchError):
     """The remote policy could not answer: unreachable, timed out, refused, or it reported an error."""
 
 
+class RemoteUnavailable(RemotePolicyError):
+    """The server is unreachable or silent: an infrastructure loss, not a policy failure."""
+
+    error_kind = "service"
+
+
 class RemotePolicy(BasePolicy):
     name = "remote"
 
@@ -212,7 +218,7 @@ class RemotePolicy(BasePolicy):
                 self._drop()
                 last = exc
             if time.monotonic() + delay > deadline:
-                raise RemotePolicyError(f"server at {self.url} is unreachable (last error: "
+                raise RemoteUnavailable(f"server at {self.url} is unreachable (last error: "
                                         f"{type(last).__name__}: {last}); gave up after waiting") from last
             time.sleep(delay)
             delay = min(delay * 2, 2.0)
@@ -223,7 +229,7 @@ class RemotePolicy(BasePolicy):
             reply = self._ws.recv(timeout=self.timeout)
         except TimeoutError as exc:
             self._drop()  # a late reply must not be read as the answer to the next request
-            raise RemotePolicyError(f"{what}: no reply from {self.url} within {self.timeout} s") from exc
+            raise RemoteUnavailable(f"{what}: no reply from {self.url} within {self.timeout} s") from exc
         if isinstance(reply, str):
             self._drop()
             raise RemotePolicyError(f"{what}: the server at {self.url} reported an error:\n{reply}")
@@ -246,7 +252,7 @@ class RemotePolicy(BasePolicy):
             except (ConnectionClosed, OSError) as exc:
                 self._drop()
                 if time.monotonic() > deadline:
-                    raise RemotePolicyError(f"{what}: lost the connection to {self.url}: {exc}") from exc
+                    raise RemoteUnavailable(f"{what}: lost the connection to {self.url}: {exc}") from exc
 
 
 def _legacy_flag() -> dict[str, bool]:
