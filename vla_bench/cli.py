@@ -131,6 +131,8 @@ def _cmd_list(args) -> int:
                           "tasks": suite.tasks(split), "protocol": suite.protocol(split).to_dict()}, indent=1))
         return 0
     print(f"suite {suite.name}; splits: {', '.join(suite.splits())} (default {suite.default_split})")
+    if suite.report.split_groups:
+        _print_split_groups(suite)
     print(f"tasks of {split} ({len(suite.tasks(split))}):")
     for t in suite.tasks(split):
         print(f"  {t}")
@@ -140,6 +142,18 @@ def _cmd_list(args) -> int:
     if proto.deviations:
         print("deviations: " + "; ".join(proto.deviations))
     return 0
+
+
+def _print_split_groups(suite) -> None:
+    """The suite's splits under the titles of its layout's ``split_groups``, each with its episode count."""
+    splits = suite.splits()
+    groups = [(t, [x for x in g if x in splits]) for t, g in suite.report.split_groups]
+    rest = [x for x in splits if not any(x in g for _, g in groups)]
+    for title, members in groups + ([("other", rest)] if rest else []):
+        counts = [len(suite.episodes(x)) for x in members]
+        print(f"{title} ({len(members)} splits, {sum(counts)} episodes):")
+        for x, n in zip(members, counts):
+            print(f"  {x:<28} {n:5d} episodes, {len(suite.tasks(x))} tasks")
 
 
 def _cmd_assets(args) -> int:
@@ -246,6 +260,16 @@ def build_parser() -> argparse.ArgumentParser:
                         "(maintainers, after an intended change of the pinned files)")
     p.add_argument("name", nargs="?")
     _add_serve(sub)
+    from vla_bench.record import add_record_parser
+
+    add_record_parser(sub)
+    p = sub.add_parser("train", help="train a policy from a recorded dataset (resumes from OUT)")
+    p.add_argument("model", choices=["udvla"])
+    p.add_argument("--data", required=True, help="a LeRobot v3.0 dataset (vla-bench record)")
+    p.add_argument("--out", required=True, help="checkpoint folder (--policy-arg checkpoint=OUT)")
+    p.add_argument("--config", help="YAML file of TrainConfig fields")
+    p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="override a config field")
+    p.add_argument("--no-progress", action="store_true")
     return parser
 
 
@@ -265,7 +289,19 @@ def _cmd_compare(args) -> int:
 
 
 COMMANDS = {"eval": _cmd_eval, "report": _cmd_report, "list": _cmd_list, "assets": _cmd_assets,
-            "serve": _cmd_serve, "compare": _cmd_compare}
+            "serve": _cmd_serve, "compare": _cmd_compare, "record": lambda a: _record(a), "train": lambda a: _train(a)}
+
+
+def _record(args) -> int:
+    from vla_bench.record import cmd_record
+
+    return cmd_record(args)
+
+
+def _train(args) -> int:
+    from vla_bench.adapters.udvla.train_udvla import cmd_train
+
+    return cmd_train(args)
 
 
 def _sigterm_as_interrupt(signum, frame) -> None:

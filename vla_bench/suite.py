@@ -77,7 +77,10 @@ class ReportLayout:
     function of this layout: ``"rates"`` (a bar chart of every summary table's rate columns, Wilson
     whiskers), ``"chain_length"`` (how many subtasks in a row each episode completed; only when
     ``chain_length > 1``), ``"breakdown"`` (one bar per task / subtask of every per_task / per_subtask
-    table). ``plot_reference``: the published methods drawn beside ours (``None``: all of them)."""
+    table). ``plot_reference``: the published methods drawn beside ours (``None``: all of them).
+
+    ``split_groups``: optional ``((title, (split, ...)), ...)``: how ``vla-bench list SUITE`` groups the splits
+    (e.g. a benchmark's standard splits and its perturbations); splits in no group are listed under "other"."""
 
     tables: tuple[Table, ...]
     split_titles: dict[str, str] = field(default_factory=dict, hash=False)
@@ -86,6 +89,7 @@ class ReportLayout:
     chain_length: int = 1
     plots: tuple[str, ...] = ("rates", "chain_length", "breakdown")
     plot_reference: tuple[str, ...] | None = None
+    split_groups: tuple[tuple[str, tuple[str, ...]], ...] = ()
 
 
 def default_layout(suite: str) -> ReportLayout:

@@ -5,15 +5,26 @@ from importlib import metadata
 from typing import Any
 
 from vla_bench.suites.libero.replay import PLAN_FORMAT as REPLAY_FORMAT
+from vla_bench.suites.libero.tasks import PRO_FAMILIES, PRO_SPLITS, base_split, family
 from vla_bench.types import EvalProtocol
 
 # 2: episode k reproduces the published loop's trial k (fixture layout included: RNG replayed, see replay.py);
 # default seed 0 (UD-VLA, OpenVLA) with the named presets below.
 VERSION = "libero-trialk-2"
-SPLITS = ("libero_spatial", "libero_object", "libero_goal", "libero_10", "libero_90")
+STANDARD_SPLITS = ("libero_spatial", "libero_object", "libero_goal", "libero_10", "libero_90")
+# LIBERO-PRO's perturbations of the four standard suites (tasks.py): libero_spatial_object, ..._swap, ..._lan,
+# ..._task, then libero_object_*, libero_goal_*, libero_10_*.
+SPLITS = STANDARD_SPLITS + PRO_SPLITS
 DEFAULT_SPLIT = "libero_spatial"
-# Longest training demos: 193 / 254 / 270 / 505 / 373 steps.
+# Longest training demos: 193 / 254 / 270 / 505 / 373 steps. A LIBERO-PRO split keeps its base suite's limit
+# (LIBERO-PRO's README: TASK_MAX_STEPS of libero_spatial_* 220, libero_object_* 280, libero_goal_* 300,
+# libero_10_* 520).
 MAX_STEPS = {"libero_spatial": 220, "libero_object": 280, "libero_goal": 300, "libero_10": 520, "libero_90": 400}
+MAX_STEPS.update({s: MAX_STEPS[base_split(s)] for s in PRO_SPLITS})
+PRO_INSTRUCTION = (
+    "the BDDL's (:language ...) line where it differs from the base task's (LIBERO-PRO's runner prompts with "
+    "env.language_instruction), else the base split's instruction"
+)
 NUM_WAIT_STEPS = 10
 DUMMY_ACTION = (0.0, 0.0, 0.0, 0.0, 0.0, 0.0, -1.0)  # hold still, gripper open
 NUM_INIT_STATES = 50
@@ -63,7 +74,7 @@ def deviations(image_size: int, hard_reset: bool, env_seed: int, protocol: str =
 
 
 def make_protocol(split: str, options: dict[str, Any], checksums: dict[str, str],
-                  tasks: tuple[str, ...] = ()) -> EvalProtocol:
+                  tasks: tuple[str, ...] = (), init_state_digests: dict[str, str] | None = None) -> EvalProtocol:
     constants = {
         "max_steps": MAX_STEPS[split],
         "num_steps_wait": NUM_WAIT_STEPS,
@@ -91,6 +102,16 @@ def make_protocol(split: str, options: dict[str, Any], checksums: dict[str, str]
         "reset_policy_each_subtask": False,
         "versions": package_versions(),
     }
+    if family(split):  # LIBERO-PRO only: the standard splits' constants (and fingerprints) stay as they were
+        constants.update({
+            "base_split": base_split(split),
+            "perturbation": family(split),
+            "perturbation_description": PRO_FAMILIES[family(split)],
+            "instruction": PRO_INSTRUCTION,
+            "init_states": "the package's own init_files/<split>/ (re-sampled by LIBERO-PRO)",
+            # Generic pairing key (vla_bench.compare.robustness_table): same task, same digest = same init states.
+            "init_state_digests": dict(init_state_digests or {}),
+        })
     return EvalProtocol(
         suite="libero",
         split=split,

@@ -17,6 +17,8 @@ def episode_id(task_id: int, init_index: int) -> str:
 # The UD-VLA paper's LIBERO table: one row per method, one column per suite, their mean as Average.
 _SUITE_COLUMNS = {"libero_spatial": ("Spatial", "spatial"), "libero_object": ("Object", "object"),
                   "libero_goal": ("Goal", "goal"), "libero_10": ("Long", "long")}
+# LIBERO-PRO's names of its perturbation families (its leaderboard's Obj / Pos / Sem / Task columns).
+_PRO_TITLES = {"object": "Obj", "swap": "Pos", "lan": "Sem", "task": "Task"}
 LIBERO_REPORT = ReportLayout(
     tables=(
         Table("libero", "LIBERO: success rate per suite", reference=True,
@@ -26,9 +28,13 @@ LIBERO_REPORT = ReportLayout(
                        Column("LIBERO-90", split="libero_90"))),
         Table("libero_per_task", "LIBERO: success per task", kind="per_task", split_column="Suite"),
     ),
-    split_titles={**{s: t for s, (t, _) in _SUITE_COLUMNS.items()}, "libero_90": "LIBERO-90"},
+    split_titles={**{s: t for s, (t, _) in _SUITE_COLUMNS.items()}, "libero_90": "LIBERO-90",
+                  **{s: f"{_SUITE_COLUMNS[T.base_split(s)][0]} ({_PRO_TITLES[T.family(s)]})" for s in T.PRO_SPLITS}},
     reference_csv="libero.csv",
     plots=("rates", "breakdown"), plot_reference=("UD-VLA",),
+    split_groups=(("standard", P.STANDARD_SPLITS),
+                  *((f"LIBERO-PRO perturbations: {T.PRO_FAMILIES[f]} (_{f})", tuple(f"{b}_{f}" for b in T.BASE_SUITES))
+                    for f in T.PRO_FAMILIES)),
 )
 
 
@@ -36,6 +42,9 @@ class LiberoSuite:
     """LIBERO on robosuite/MuJoCo under the published UD-VLA / OpenVLA / openpi protocol.
 
     Episode k of a task is trial k of the published loop (one env per task, seeded once, k+1 resets).
+    Splits: the standard suites and LIBERO-PRO's perturbations of the four evaluated ones
+    (``libero_spatial_swap`` etc., ``tasks.PRO_SPLITS``) under the same protocol, each with its own BDDL and
+    init-state files from the package.
     Options (all official by default; any other value is listed in the protocol's deviations):
     ``protocol`` the published loop whose seed is used: ``openvla`` (default; also UD-VLA's: env.seed(0)) or
     ``openpi`` (env.seed(7)); ``env_seed`` overrides the preset's seed (a deviation unless equal to it);
@@ -100,7 +109,8 @@ class LiberoSuite:
     def protocol(self, split: str | None = None) -> EvalProtocol:
         split = check_split(self, split)
         checksums = {**T.checksums(split), **libero_assets.protocol_checksums()}
-        return P.make_protocol(split, self._options, checksums, tuple(self.tasks(split)))
+        digests = T.init_state_digests(split) if T.family(split) else None
+        return P.make_protocol(split, self._options, checksums, tuple(self.tasks(split)), digests)
 
     def make_env(self, config: EnvConfig | None = None):
         from vla_bench.suites.libero.env import LiberoEnv

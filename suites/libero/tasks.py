@@ -2,6 +2,15 @@
 
 ``libero.libero.benchmark`` imports only numpy/yaml (no MuJoCo, no robosuite, nothing rendered), so
 listing episodes stays cheap. Its suite classes print a line on construction; we read its task map.
+
+LIBERO-PRO's perturbation splits (``<suite>_<family>``, family in :data:`PRO_FAMILIES`) come with the same
+package: the same ten task names in the same order as their base suite, their own BDDL files and their own
+init states (re-sampled: none equals the base suite's). The package's task map derives every task's
+language from its file name, i.e. the *base* instruction, for the perturbed splits too; LIBERO-PRO's own
+runner (``libero/evaluation/runner.py``) prompts the policy with the BDDL's ``(:language ...)`` line
+(``env.language_instruction``). So a perturbed task's instruction is its BDDL language line where that line
+differs from the base task's (``_lan`` paraphrases, ``_task`` new goals), and otherwise the base split's
+instruction, so that ``_object``/``_swap`` change nothing but the scene.
 """
 from __future__ import annotations
 
@@ -13,6 +22,39 @@ from typing import NamedTuple
 import numpy as np
 
 from vla_bench.types import VlaBenchError
+
+
+BASE_SUITES = ("libero_spatial", "libero_object", "libero_goal", "libero_10")
+# LIBERO-PRO's perturbation families with files in the package, as its evaluation_config.yaml maps them
+# (use_object: object, use_swap: swap, use_language: lan, use_task: task). Its fifth, ``env``
+# (use_environment), is registered in the package's task map but ships no BDDL or init files.
+PRO_FAMILIES = {"object": "object appearance, size and colour", "swap": "object positions swapped",
+                "lan": "paraphrased instruction", "task": "new task logic and goal"}
+PRO_SPLITS = tuple(f"{b}_{f}" for b in BASE_SUITES for f in PRO_FAMILIES)
+
+
+def base_split(split: str) -> str:
+    """The standard suite a split perturbs (itself for a standard split)."""
+    for b in BASE_SUITES:
+        if split.startswith(b + "_") and split[len(b) + 1:] in PRO_FAMILIES:
+            return b
+    return split
+
+
+def family(split: str) -> str | None:
+    """The LIBERO-PRO perturbation family of a split (None for a standard split)."""
+    b = base_split(split)
+    return split[len(b) + 1:] if b != split else None
+
+
+def bddl_language(path: Path) -> str:
+    """The BDDL's ``(:language ...)`` line as LIBERO's parser reads it (bddl's tokens joined by spaces)."""
+    from bddl.parsing import scan_tokens  # pure Python
+
+    for group in scan_tokens(filename=str(path)):
+        if isinstance(group, list) and group and group[0] == ":language":
+            return " ".join(group[1:])
+    raise VlaBenchError(f"{path}: no (:language ...) line")
 
 
 class TaskInfo(NamedTuple):
@@ -43,14 +85,23 @@ def task_list(split: str) -> tuple[TaskInfo, ...]:
     tasks = list(benchmark.task_maps[split].values())  # task order index 0 = identity, as evaluated
     bddl_root = Path(get_libero_path("bddl_files"))
     init_root = Path(get_libero_path("init_states"))
+    base = base_split(split)
+    base_tasks = task_list(base) if base != split else None
+    if base_tasks is not None and [t.name for t in tasks] != [t.name for t in base_tasks]:
+        raise VlaBenchError(f"{split}: its tasks are not those of {base} in the same order; the package changed")
     out = []
     for i, t in enumerate(tasks):
+        bddl = (bddl_root / t.problem_folder / t.bddl_file).resolve()
+        language = t.language
+        if base_tasks is not None and bddl.is_file():
+            own = bddl_language(bddl)
+            language = base_tasks[i].language if own == bddl_language(base_tasks[i].bddl_file) else own
         out.append(
             TaskInfo(
                 task_id=i,
                 name=t.name,
-                language=t.language,
-                bddl_file=(bddl_root / t.problem_folder / t.bddl_file).resolve(),
+                language=language,
+                bddl_file=bddl,
                 init_states_file=(init_root / t.problem_folder / f"{t.init_states_file}.npz").resolve(),
             )
         )
@@ -74,6 +125,20 @@ def init_states(split: str, task_id: int) -> np.ndarray:
     states = load_initial_states(info.init_states_file)
     states.setflags(write=False)
     return states
+
+
+@functools.lru_cache(maxsize=None)
+def init_state_digests(split: str) -> dict[str, str]:
+    """{task name: sha256 of its init-state array (shape, dtype and bytes)}: two splits' episode k of a task
+    start from the same state exactly when their digests agree (LIBERO-PRO re-sampled every perturbed split's
+    init states, so no perturbed split shares them with its base suite)."""
+    out = {}
+    for t in task_list(split):
+        a = np.ascontiguousarray(init_states(split, t.task_id))
+        h = hashlib.sha256(f"{a.shape}{a.dtype.str}".encode())
+        h.update(a.tobytes())
+        out[t.name] = h.hexdigest()
+    return out
 
 
 @functools.lru_cache(maxsize=None)
