@@ -25,13 +25,13 @@ import numpy as np
 
 
 def _env_loop(address, authkey, seconds, index, out, go):
-    from vla_bench.backends import _quiet_stdout
+    from vla_bench.episode import quiet_stdout
     from vla_bench.policy import Session
     from vla_bench.service import ServedPolicy
     from vla_bench.suite import EnvConfig
     from vla_bench.suites.calvin import CalvinSuite
 
-    _quiet_stdout()
+    quiet_stdout()
     suite = CalvinSuite(num_sequences=16)
     env = suite.make_env(EnvConfig(cameras=()))
     policy = ServedPolicy(address, authkey)

@@ -17,7 +17,7 @@ from collections import deque
 from dataclasses import dataclass, replace
 from typing import Any, Callable, Protocol
 
-from vla_bench.episode import Job, Worker, retryable
+from vla_bench.episode import Job, Worker, die_with_parent, quiet_stdout, retryable
 from vla_bench.types import EpisodeResult, EpisodeSpec, VlaBenchError
 
 # --------------------------------------------------------------------------------------------- backends
@@ -59,25 +59,18 @@ class InProcessBackend:
             worker.close()
 
 
-def _die_with_parent() -> None:
-    """Linux: the kernel kills this worker when the driver dies (even by kill -9), so no worker or hung
-    policy outlives its run."""
-    if sys.platform.startswith("linux"):
-        try:
-            import ctypes
-
-            ctypes.CDLL("libc.so.6", use_errno=True).prctl(1, signal.SIGKILL)  # PR_SET_PDEATHSIG
-        except OSError:
-            pass
-
-
 def _worker_main(job: Job, conn, index: int = 0) -> None:
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # the driver handles Ctrl-C and stops workers itself
     signal.signal(signal.SIGTERM, signal.SIG_DFL)
-    _die_with_parent()
-    _quiet_stdout()
+    die_with_parent()
+    quiet_stdout()
     try:
-        worker = Worker(job, index)
+        policy = None
+        if job.service_addresses:
+            from vla_bench.service import ServedPolicy
+
+            policy = ServedPolicy(job.service_addresses[index % len(job.service_addresses)], job.service_authkey)
+        worker = Worker(job, index, policy)
     except BaseException as exc:
         msg = str(exc) if isinstance(exc, VlaBenchError) else f"{type(exc).__name__}: {exc}\n{traceback.format_exc()}"
         conn.send(("init_error", msg))
@@ -95,18 +88,6 @@ def _worker_main(job: Job, conn, index: int = 0) -> None:
         pass  # the driver went away: nothing to report to
     finally:
         worker.close()
-
-
-def _quiet_stdout() -> None:
-    """Simulators print banners straight to file descriptor 1 (PyBullet's build time, argv[0]=...), which
-    would overwrite the driver's progress bar: a worker's fd 1 goes to /dev/null; its warnings use stderr."""
-    try:
-        sys.stdout.flush()
-        devnull = os.open(os.devnull, os.O_WRONLY)
-        os.dup2(devnull, 1)
-        os.close(devnull)
-    except OSError:
-        pass
 
 
 class _Services:

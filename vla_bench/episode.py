@@ -6,6 +6,8 @@ run. ``run_episode`` never raises for policy or simulator errors: they become ``
 from __future__ import annotations
 
 import os
+import signal
+import sys
 import time
 import traceback
 from dataclasses import dataclass
@@ -43,6 +45,8 @@ class Job:
     service_authkey: bytes = b""
     max_batch: int = 8
     max_wait_ms: float = 5.0
+    # Observers built in each worker: ("module:Factory", keyword arguments) pairs (e.g. the dataset recorder).
+    observers: tuple[tuple[str, dict[str, Any]], ...] = ()
 
 
 class EpisodeObserver(Protocol):
@@ -118,6 +122,9 @@ def run_episode(env, policy, spec: EpisodeSpec, job: Job, attempt: int = 1,
             obs.step = steps
             chunk = action_spec.validate(policy.act_batch([session], [obs])[0])
             for a in chunk:
+                for o in observers:
+                    if hasattr(o, "act"):  # optional: observers that record the executed actions
+                        o.act(a)
                 res = env.step(a)
                 steps += 1
                 obs = res.obs
@@ -156,6 +163,14 @@ def run_episode(env, policy, spec: EpisodeSpec, job: Job, attempt: int = 1,
     return result
 
 
+def make_observer(path: str, kwargs: dict[str, Any]) -> EpisodeObserver:
+    """An observer from a ``Job.observers`` entry: "module:Factory" called with ``kwargs``."""
+    import importlib
+
+    module, _, attr = path.partition(":")
+    return getattr(importlib.import_module(module), attr)(**kwargs)
+
+
 INFRA_ERRORS = ("service", "node_lost")  # the machine failed, not the policy: two more tries
 
 
@@ -166,29 +181,49 @@ def retryable(result: EpisodeResult, max_attempts: int) -> bool:
     return result.attempt < max_attempts + (2 if kind in INFRA_ERRORS else 0)
 
 
+def die_with_parent() -> None:
+    """Linux: the kernel kills this worker when the driver dies (even by kill -9), so no worker or hung
+    policy outlives its run."""
+    if sys.platform.startswith("linux"):
+        try:
+            import ctypes
+
+            ctypes.CDLL("libc.so.6", use_errno=True).prctl(1, signal.SIGKILL)  # PR_SET_PDEATHSIG
+        except OSError:
+            pass
+
+
+def quiet_stdout() -> None:
+    """Simulators print banners straight to file descriptor 1 (PyBullet's build time, argv[0]=...), which
+    would overwrite the driver's progress bar: a worker's fd 1 goes to /dev/null; its warnings use stderr."""
+    try:
+        sys.stdout.flush()
+        devnull = os.open(os.devnull, os.O_WRONLY)
+        os.dup2(devnull, 1)
+        os.close(devnull)
+    except OSError:
+        pass
+
+
 class Worker:
     """One process's suite, env and policy. Policy first: it decides cameras and privileged access."""
 
     def __init__(self, job: Job, index: int = 0, policy=None):
         self.job = job
         self.suite = registry.make_suite(job.suite, **job.suite_options)
-        if policy is not None:
+        if policy is not None:  # e.g. the client of a policy service, built by the backend
             self.policy = policy
-        elif job.service_addresses:
-            from vla_bench.service import ServedPolicy
-
-            address = job.service_addresses[index % len(job.service_addresses)]
-            self.policy = ServedPolicy(address, job.service_authkey)
         else:
             self.policy = as_policy(registry.make_policy(job.policy, **job.policy_options), job.policy)
         cameras = self.policy.cameras
-        if job.video_dir and cameras == ():
-            cameras = None  # a video needs pixels even when the policy does not
+        if (job.video_dir or job.observers) and cameras == ():
+            cameras = None  # a video (or a recording) needs pixels even when the policy does not
         self.env_config = EnvConfig(cameras=cameras, image_size=job.image_size or self.policy.image_size,
                                     privileged=bool(self.policy.privileged))
         self.env = self.suite.make_env(self.env_config)
         self.observers: tuple[EpisodeObserver, ...] = (
-            (VideoObserver(job.video_dir, job.video_fps),) if job.video_dir else ())
+            (VideoObserver(job.video_dir, job.video_fps),) if job.video_dir else ()) + tuple(
+            make_observer(path, kwargs) for path, kwargs in job.observers)
 
     def policy_config(self) -> dict[str, Any]:
         """The policy as built (what the manifest records), including env-facing overrides."""

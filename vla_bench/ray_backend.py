@@ -18,7 +18,7 @@ import numpy as np
 import ray
 from ray.exceptions import ActorDiedError, ActorUnavailableError, RayActorError, RayTaskError
 
-from vla_bench.episode import Job, Worker, retryable
+from vla_bench.episode import Job, Worker, quiet_stdout, retryable
 from vla_bench.policy import Session, SessionPolicy, as_policy
 from vla_bench.types import EpisodeResult, EpisodeSpec, Observation, VlaBenchError
 
@@ -110,9 +110,7 @@ class EnvActor:
     """One env worker: the suite's env and the policy (its own, or a handle to a policy actor)."""
 
     def __init__(self, job: Job, index: int, service=None, service_info=None):
-        from vla_bench.backends import _quiet_stdout
-
-        _quiet_stdout()
+        quiet_stdout()
         policy = RayServedPolicy(service, service_info) if service is not None else None
         self.worker = Worker(job, index, policy=policy)
 

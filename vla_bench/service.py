@@ -23,6 +23,7 @@ from typing import Any
 import numpy as np
 
 from vla_bench import registry
+from vla_bench.episode import die_with_parent
 from vla_bench.policy import Session, SessionPolicy, as_policy
 from vla_bench.types import EpisodeSpec, Observation, VlaBenchError
 
@@ -138,9 +139,7 @@ def serve_forever(policy_name: str, policy_options: dict[str, Any], config: Serv
     """Build the policy, listen on ``config.address`` and answer until the parent sends None on ``ready``
     or goes away. ``ready`` (a Connection) gets ("ready", describe(policy)) or ("init_error", message)."""
     signal.signal(signal.SIGINT, signal.SIG_IGN)
-    from vla_bench.backends import _die_with_parent
-
-    _die_with_parent()
+    die_with_parent()
     try:
         policy = as_policy(registry.make_policy(policy_name, **policy_options), policy_name)
         listener = Listener(config.address, family="AF_UNIX", authkey=config.authkey)
