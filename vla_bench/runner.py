@@ -43,6 +43,8 @@ class EvalConfig:
     max_wait_ms: float = 5.0
     device: str | None = None    # passed to the policy as its ``device`` option
     ray_address: str | None = None
+    image_size: int | None = None  # env image size (None: the policy's, else the protocol's)
+    observers: tuple[tuple[str, dict[str, Any]], ...] = ()  # ("module:Factory", kwargs), built in each worker
 
     def __post_init__(self) -> None:
         if self.policy_workers < 0:
@@ -165,7 +167,8 @@ def evaluate(cfg: EvalConfig, backend: Backend | None = None) -> Path:
                   reset_policy_each_subtask=protocol.reset_policy_each_subtask,
                   video_dir=str(run_dir / "videos") if cfg.video else None,
                   video_fps=protocol.control_hz, episode_timeout=cfg.episode_timeout,
-                  policy_workers=cfg.policy_workers, max_batch=cfg.max_batch, max_wait_ms=cfg.max_wait_ms)
+                  policy_workers=cfg.policy_workers, max_batch=cfg.max_batch, max_wait_ms=cfg.max_wait_ms,
+                  image_size=cfg.image_size, observers=tuple(cfg.observers))
         records = store.records()
         done, attempts = {}, {}
         for r in records:
