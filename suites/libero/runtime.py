@@ -21,8 +21,9 @@ _prepared = False
 
 
 def cache_dir() -> Path:
-    base = os.environ.get("XDG_CACHE_HOME") or os.path.join(os.path.expanduser("~"), ".cache")
-    return Path(base) / "vla-bench" / "libero"
+    from vla_bench.assets import cache_dir as harness_cache
+
+    return harness_cache("libero")
 
 
 def _set_gl_env() -> str:
