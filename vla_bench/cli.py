@@ -247,6 +247,12 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--format", choices=["md", "json", "html"], default="md",
                    help="what to print; html: write OUT/compare.html and print its path")
     p.add_argument("--out", help="folder for compare.md/.json/.html (default: none; results/compare for html)")
+    p = sub.add_parser("robustness", help="one policy on a base split and its perturbations: success and drop")
+    p.add_argument("base_run", help="run directory on the base split")
+    p.add_argument("perturbed_runs", nargs="+", help="run directories on perturbed splits")
+    p.add_argument("--format", choices=["md", "json"], default="md")
+    p.add_argument("--no-reference", action="store_true", help="leave out the published rows")
+    p.add_argument("--out", help="folder for robustness.md/.json (default: none)")
     p = sub.add_parser("list", help="suites and policies; a suite's splits, tasks, protocol and episodes")
     p.add_argument("suite", nargs="?")
     p.add_argument("--split")
@@ -260,16 +266,6 @@ def build_parser() -> argparse.ArgumentParser:
                         "(maintainers, after an intended change of the pinned files)")
     p.add_argument("name", nargs="?")
     _add_serve(sub)
-    from vla_bench.record import add_record_parser
-
-    add_record_parser(sub)
-    p = sub.add_parser("train", help="train a policy from a recorded dataset (resumes from OUT)")
-    p.add_argument("model", choices=["udvla"])
-    p.add_argument("--data", required=True, help="a LeRobot v3.0 dataset (vla-bench record)")
-    p.add_argument("--out", required=True, help="checkpoint folder (--policy-arg checkpoint=OUT)")
-    p.add_argument("--config", help="YAML file of TrainConfig fields")
-    p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="override a config field")
-    p.add_argument("--no-progress", action="store_true")
     return parser
 
 
@@ -288,20 +284,19 @@ def _cmd_compare(args) -> int:
     return 0
 
 
+def _cmd_robustness(args) -> int:
+    from vla_bench import compare
+
+    r = compare.robustness_paths(args.base_run, args.perturbed_runs, reference=not args.no_reference)
+    print(compare.robustness_markdown(r) if args.format == "md" else compare.robustness_json(r))
+    if args.out:
+        paths = compare.write_robustness(r, Path(args.out))
+        print(f"written: {', '.join(str(p) for p in paths)}", file=sys.stderr)
+    return 0
+
+
 COMMANDS = {"eval": _cmd_eval, "report": _cmd_report, "list": _cmd_list, "assets": _cmd_assets,
-            "serve": _cmd_serve, "compare": _cmd_compare, "record": lambda a: _record(a), "train": lambda a: _train(a)}
-
-
-def _record(args) -> int:
-    from vla_bench.record import cmd_record
-
-    return cmd_record(args)
-
-
-def _train(args) -> int:
-    from vla_bench.adapters.udvla.train_udvla import cmd_train
-
-    return cmd_train(args)
+            "serve": _cmd_serve, "compare": _cmd_compare, "robustness": _cmd_robustness}
 
 
 def _sigterm_as_interrupt(signum, frame) -> None:

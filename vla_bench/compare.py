@@ -8,6 +8,12 @@ finished (errored episodes count as failures, as in the report). Paired statisti
 * mean subtasks in a row (suites whose layout has ``chain_length > 1``, e.g. CALVIN's Avg. Len.): paired t
   interval and p-value, and a paired bootstrap percentile interval (10,000 resamples, fixed seed);
 * the same success statistics per task (p-values not adjusted for multiple comparisons).
+
+`vla-bench robustness BASE_RUN PERTURBED_RUN...` (:func:`robustness_table`): one policy on a base split and
+perturbations of it (runs of different protocols): base success, each perturbed success and the drop, paired
+where episodes start from the same state (:func:`episode_pairs`), unpaired (Newcombe's hybrid score interval
+for independent proportions, Fisher's exact test) where they do not; the suite's published rows beside it
+(``ReportLayout.robustness_reference``).
 """
 from __future__ import annotations
 
@@ -341,5 +347,240 @@ def write(c: Comparison, out_dir: Path) -> list[Path]:
     return paths
 
 
+# ------------------------------------------------------------------------------------------ robustness
+
+ROBUSTNESS_SCHEMA_VERSION = 1
+
+
+def newcombe_unpaired(ka: int, na: int, kb: int, nb: int, z: float = Z95) -> tuple[float, float]:
+    """95% interval for p_B − p_A from two independent samples (Newcombe 1998, hybrid score method 10:
+    the Wilson limits of each proportion combined in quadrature)."""
+    if not na or not nb:
+        return -1.0, 1.0
+    pa, pb = ka / na, kb / nb
+    la, ua = wilson(ka, na, z)
+    lb, ub = wilson(kb, nb, z)
+    d = pb - pa
+    return max(-1.0, d - math.sqrt((pb - lb) ** 2 + (ua - pa) ** 2)), min(1.0, d + math.sqrt((ub - pb) ** 2 + (pa - la) ** 2))
+
+
+def fisher_exact(ka: int, na: int, kb: int, nb: int) -> float:
+    """Two-sided Fisher exact test of two independent success counts."""
+    from scipy.stats import fisher_exact as fe
+
+    if not na or not nb:
+        return 1.0
+    return float(fe([[ka, na - ka], [kb, nb - kb]]).pvalue)
+
+
+def _init_digest(run: Run, task: str) -> str | None:
+    digests = ((run.manifest.get("protocol") or {}).get("constants") or {}).get("init_state_digests") or {}
+    return digests.get(task)
+
+
+def episode_pairs(base: Run, other: Run) -> list[tuple[EpisodeResult, EpisodeResult]]:
+    """Episodes of the two runs that start from the same state, matched by episode id.
+
+    Runs of one protocol fingerprint pair every shared episode id (as ``compare`` does). Runs of different
+    protocols (a split and its perturbation) pair an episode id only when its task is the same in both and
+    both protocols declare the same init-state digest for that task (``constants["init_state_digests"]``,
+    ``{task: digest}``); a suite that declares none gets unpaired statistics."""
+    ra = {e.episode_id: e for e in base.results}
+    same = base.manifest.get("protocol_fingerprint") == other.manifest.get("protocol_fingerprint")
+    out = []
+    for e in sorted(other.results, key=lambda x: x.index):
+        a = ra.get(e.episode_id)
+        if a is None:
+            continue
+        if same or (a.task == e.task and _init_digest(base, a.task) is not None
+                    and _init_digest(base, a.task) == _init_digest(other, e.task)):
+            out.append((a, e))
+    return out
+
+
+def _policy_identity(run: Run) -> tuple:
+    m = run.manifest
+    return m.get("policy"), json.dumps(m.get("policy_config") or {}, sort_keys=True, default=str)
+
+
+def check_robustness_runs(base: Run, perturbed: list[Run]) -> None:
+    """One policy, one suite, the same suite options and deviations; different splits."""
+    if not perturbed:
+        raise VlaBenchError("robustness: name at least one perturbed run after the base run")
+    for r in perturbed:
+        if r.suite != base.suite:
+            raise VlaBenchError(f"robustness: {r.path} is suite {r.suite}, the base run {base.path} is {base.suite}")
+        if _policy_identity(r) != _policy_identity(base):
+            raise VlaBenchError(f"robustness: {r.path} evaluated policy {r.manifest.get('policy')!r} "
+                                f"{r.manifest.get('policy_config')}, the base run {base.path} "
+                                f"{base.manifest.get('policy')!r} {base.manifest.get('policy_config')}; "
+                                "a robustness table is about one policy")
+        for key in ("suite_options", "deviations"):
+            va, vb = base.manifest.get(key) or ({} if key == "suite_options" else []), \
+                r.manifest.get(key) or ({} if key == "suite_options" else [])
+            if va != vb:
+                raise VlaBenchError(f"robustness: {key} differ (their numbers are not measured the same way): "
+                                    f"base {base.path}: {va}; {r.path}: {vb}")
+
+
+@dataclass
+class Robustness:
+    base: Run
+    perturbed: list[Run]
+    base_stats: dict[str, Any]
+    rows: list[dict[str, Any]]
+    reference: list[dict[str, Any]] = field(default_factory=list)
+    reference_source: str | None = None
+
+    def to_dict(self) -> dict[str, Any]:
+        return _clean({"schema_version": ROBUSTNESS_SCHEMA_VERSION, "kind": "robustness",
+                       "suite": self.base.suite, "policy": self.base.label,
+                       "base": {**run_info(self.base), **self.base_stats},
+                       "perturbed": self.rows, "reference": self.reference,
+                       "reference_source": self.reference_source})
+
+
+def _rate(results: list[EpisodeResult]) -> dict[str, Any]:
+    n, k = len(results), sum(bool(e.success) for e in results)
+    lo, hi = wilson(k, n) if n else (float("nan"), float("nan"))
+    return {"n": n, "successes": k, "rate": k / n if n else None, "ci": [lo, hi], "ci_method": "wilson-95"}
+
+
+def robustness_row(base: Run, run: Run) -> dict[str, Any]:
+    """Success of a perturbed run and its drop from the base run (base − perturbed; > 0: worse under the
+    perturbation): paired over the episodes that start from the same state, else unpaired over all."""
+    pairs = episode_pairs(base, run)
+    row: dict[str, Any] = {"path": str(run.path), "split": run.manifest.get("split"), "label": run.label,
+                           "protocol_fingerprint": run.manifest.get("protocol_fingerprint"),
+                           "errors": sum(e.error is not None for e in run.results), **_rate(run.results)}
+    if pairs:
+        st = _success_stats(pairs)  # B = perturbed, A = base: diff = p_pert − p_base
+        row.update({"pairing": "paired", "episodes_paired": len(pairs),
+                    "base_rate_on_pairs": st["a"]["rate"], "rate_on_pairs": st["b"]["rate"],
+                    "drop": -st["diff"], "drop_ci": [-st["ci"][1], -st["ci"][0]], "ci_method": "newcombe-paired-95",
+                    "p_value": st["p_value"], "test": "mcnemar-exact",
+                    "base_only": st["a_only"], "perturbed_only": st["b_only"]})
+    else:
+        a = _rate(base.results)
+        lo, hi = newcombe_unpaired(a["successes"], a["n"], row["successes"], row["n"])
+        row.update({"pairing": "unpaired", "episodes_paired": 0,
+                    "drop": (a["rate"] - row["rate"]) if a["n"] and row["n"] else None,
+                    "drop_ci": [-hi, -lo], "ci_method": "newcombe-unpaired-95",
+                    "p_value": fisher_exact(a["successes"], a["n"], row["successes"], row["n"]),
+                    "test": "fisher-exact"})
+    return row
+
+
+def _reference_rows(base: Run, splits: list[str]) -> tuple[list[dict[str, Any]], str | None]:
+    import pandas as pd
+
+    from vla_bench.report import reference_path
+
+    name = layout_of(base).robustness_reference
+    if not name or not reference_path(name).exists():
+        return [], None
+    df = pd.read_csv(reference_path(name))
+    df = df[df["split"].isin(splits)]
+    return ([{"method": r.method, "split": r.split, "success": float(r.success), "source": r.source}
+             for r in df.itertuples()], name)
+
+
+def robustness_table(base: Run, perturbed: list[Run], reference: bool = True) -> Robustness:
+    """One policy on a base split and its perturbations: base success, each perturbed success and the drop."""
+    check_robustness_runs(base, perturbed)
+    rows = [robustness_row(base, r) for r in perturbed]
+    ref, src = _reference_rows(base, [base.manifest.get("split")] + [r["split"] for r in rows]) if reference else ([], None)
+    return Robustness(base, list(perturbed), {**_rate(base.results),
+                                              "errors": sum(e.error is not None for e in base.results)},
+                      rows, ref, src)
+
+
+def robustness_paths(base: str | Path, perturbed: list[str | Path], reference: bool = True) -> Robustness:
+    runs = load_runs([base, *perturbed])
+    return robustness_table(runs[0], runs[1:], reference)
+
+
+def _title(run: Run, split: str | None) -> str:
+    return layout_of(run).split_titles.get(split or "", split or "?")
+
+
+def robustness_rows(r: Robustness) -> list[dict[str, str]]:
+    b = r.base_stats
+    out = [{"Split": f"{r.base.manifest.get('split')} (base)", "Title": _title(r.base, r.base.manifest.get("split")),
+            "N": str(b["n"]), "Success [95% CI]": f"{_pct(b['rate'])} [{_pct(b['ci'][0])}, {_pct(b['ci'][1])}]",
+            "Drop (pts)": "–", "Drop 95% CI": "–", "Pairing": "–", "Test": "–"}]
+    for x in r.rows:
+        pairing = (f"paired ({x['episodes_paired']} episodes)" if x["pairing"] == "paired"
+                   else "unpaired (no episode starts from the same state)")
+        test = (f"McNemar exact p={_p(x['p_value'])}" if x["test"] == "mcnemar-exact"
+                else f"Fisher exact p={_p(x['p_value'])}")
+        out.append({"Split": x["split"], "Title": _title(r.base, x["split"]), "N": str(x["n"]),
+                    "Success [95% CI]": f"{_pct(x['rate'])} [{_pct(x['ci'][0])}, {_pct(x['ci'][1])}]",
+                    "Drop (pts)": _pts(x["drop"]),
+                    "Drop 95% CI": f"[{_pts(x['drop_ci'][0])}, {_pts(x['drop_ci'][1])}]"
+                                   + (" (Newcombe paired)" if x["pairing"] == "paired" else " (Newcombe)"),
+                    "Pairing": pairing, "Test": test})
+    return out
+
+
+def robustness_reference_rows(r: Robustness) -> list[dict[str, str]]:
+    """The published success per split (rows) and method (columns)."""
+    splits = [r.base.manifest.get("split")] + [x["split"] for x in r.rows]
+    methods = list(dict.fromkeys(x["method"] for x in r.reference))
+    val = {(x["method"], x["split"]): x["success"] for x in r.reference}
+    return [{"Split": s, **{m: (_pct(val[(m, s)]) if (m, s) in val else "–") for m in methods}}
+            for s in splits if any((m, s) in val for m in methods)]
+
+
+def robustness_notes(r: Robustness) -> list[str]:
+    out = [f"Policy {r.base.label}; suite {r.base.suite}; base run {r.base.path}. Drop = base − perturbed "
+           "success (positive: the perturbation hurts).",
+           "Paired: episodes with the same id that start from the same state (same protocol, or the same task "
+           "with the same declared init-state digest): Newcombe's paired interval and the exact McNemar test. "
+           "Unpaired: all finished episodes of each run, Newcombe's hybrid score interval for independent "
+           "proportions and Fisher's exact test. Errored episodes count as failures."]
+    errs = {x["split"]: x["errors"] for x in r.rows if x["errors"]}
+    if r.base_stats.get("errors") or errs:
+        out.append(f"Errored episodes: base {r.base_stats.get('errors', 0)}"
+                   + "".join(f", {s} {n}" for s, n in errs.items()) + ".")
+    devs = r.base.manifest.get("deviations") or []
+    if devs:
+        out.append("All runs deviate from the official protocol in the same way: " + "; ".join(devs))
+    if r.reference:
+        srcs = sorted({x["source"] for x in r.reference})
+        out.append(f"Published rows from {r.reference_source}: " + "; ".join(srcs) + ".")
+    return out
+
+
+def robustness_markdown(r: Robustness) -> str:
+    import pandas as pd
+
+    md = dict(index=False, disable_numparse=True)
+    parts = [f"### Robustness: {r.base.label} on {r.base.manifest.get('split')} and its perturbations\n",
+             pd.DataFrame(robustness_rows(r)).to_markdown(**md), "",
+             "\n".join(f"- {n}" for n in robustness_notes(r)), ""]
+    ref = robustness_reference_rows(r)
+    if ref:
+        parts += ["### Published success (reference)\n", pd.DataFrame(ref).to_markdown(**md), ""]
+    return "\n".join(parts)
+
+
+def robustness_json(r: Robustness) -> str:
+    return json.dumps(r.to_dict(), indent=2, allow_nan=False)
+
+
+def write_robustness(r: Robustness, out_dir: Path) -> list[Path]:
+    out_dir = Path(out_dir)
+    if out_dir.exists() and not out_dir.is_dir():
+        raise VlaBenchError(f"robustness output {out_dir} is a file, not a folder; pass --out FOLDER")
+    out_dir.mkdir(parents=True, exist_ok=True)
+    paths = [out_dir / "robustness.md", out_dir / "robustness.json"]
+    paths[0].write_text(robustness_markdown(r))
+    paths[1].write_text(robustness_json(r))
+    return paths
+
+
 __all__ = ["Comparison", "compare_runs", "compare_paths", "check_comparable", "mcnemar_exact", "newcombe_paired",
-           "paired_bootstrap", "paired_t", "to_markdown", "to_json", "to_html", "write"]
+           "paired_bootstrap", "paired_t", "to_markdown", "to_json", "to_html", "write", "Robustness",
+           "robustness_table", "robustness_paths", "robustness_markdown", "robustness_json", "write_robustness",
+           "newcombe_unpaired", "fisher_exact", "episode_pairs"]

@@ -80,7 +80,9 @@ class ReportLayout:
     table). ``plot_reference``: the published methods drawn beside ours (``None``: all of them).
 
     ``split_groups``: optional ``((title, (split, ...)), ...)``: how ``vla-bench list SUITE`` groups the splits
-    (e.g. a benchmark's standard splits and its perturbations); splits in no group are listed under "other"."""
+    (e.g. a benchmark's standard splits and its perturbations); splits in no group are listed under "other".
+    ``robustness_reference``: a CSV in ``vla_bench/reference/`` with columns ``method,split,success,source``
+    (long format): published success per split, shown beside ``vla-bench robustness`` tables."""
 
     tables: tuple[Table, ...]
     split_titles: dict[str, str] = field(default_factory=dict, hash=False)
@@ -90,6 +92,7 @@ class ReportLayout:
     plots: tuple[str, ...] = ("rates", "chain_length", "breakdown")
     plot_reference: tuple[str, ...] | None = None
     split_groups: tuple[tuple[str, tuple[str, ...]], ...] = ()
+    robustness_reference: str | None = None
 
 
 def default_layout(suite: str) -> ReportLayout:

@@ -35,6 +35,7 @@ LIBERO_REPORT = ReportLayout(
     split_groups=(("standard", P.STANDARD_SPLITS),
                   *((f"LIBERO-PRO perturbations: {T.PRO_FAMILIES[f]} (_{f})", tuple(f"{b}_{f}" for b in T.BASE_SUITES))
                     for f in T.PRO_FAMILIES)),
+    robustness_reference="libero_pro.csv",
 )
 
 
