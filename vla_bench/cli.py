@@ -266,6 +266,16 @@ def build_parser() -> argparse.ArgumentParser:
                         "(maintainers, after an intended change of the pinned files)")
     p.add_argument("name", nargs="?")
     _add_serve(sub)
+    from vla_bench.record import add_record_parser
+
+    add_record_parser(sub)
+    p = sub.add_parser("train", help="train a policy from a recorded dataset (resumes from OUT)")
+    p.add_argument("model", choices=["udvla"])
+    p.add_argument("--data", required=True, help="a LeRobot v3.0 dataset (vla-bench record)")
+    p.add_argument("--out", required=True, help="checkpoint folder (--policy-arg checkpoint=OUT)")
+    p.add_argument("--config", help="YAML file of TrainConfig fields")
+    p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="override a config field")
+    p.add_argument("--no-progress", action="store_true")
     return parser
 
 
@@ -296,7 +306,19 @@ def _cmd_robustness(args) -> int:
 
 
 COMMANDS = {"eval": _cmd_eval, "report": _cmd_report, "list": _cmd_list, "assets": _cmd_assets,
-            "serve": _cmd_serve, "compare": _cmd_compare, "robustness": _cmd_robustness}
+            "serve": _cmd_serve, "compare": _cmd_compare, "robustness": _cmd_robustness, "record": lambda a: _record(a), "train": lambda a: _train(a)}
+
+
+def _record(args) -> int:
+    from vla_bench.record import cmd_record
+
+    return cmd_record(args)
+
+
+def _train(args) -> int:
+    from vla_bench.adapters.udvla.train_udvla import cmd_train
+
+    return cmd_train(args)
 
 
 def _sigterm_as_interrupt(signum, frame) -> None:
