@@ -54,7 +54,7 @@ class InProcessBackend:
                 result = worker.run(spec, attempt)
                 on_result(result)
                 if retryable(result, job.max_attempts):
-                    queue.append((spec, attempt + 1))
+                    queue.appendleft((spec, attempt + 1))  # retried at once, as LocalBackend does
         finally:
             worker.close()
 
