@@ -80,6 +80,16 @@ def test_list_groups_the_splits_with_counts(capsys):
     assert "  libero_goal_swap" in out and "500 episodes, 10 tasks" in out
 
 
+def test_report_gives_a_perturbed_run_its_column(tmp_path):
+    from vla_bench.report import build_tables, load_runs
+
+    base = _fake_run(tmp_path / "b", "libero_spatial", [1, 1, 1, 0])
+    lan = _fake_run(tmp_path / "l", "libero_spatial_lan", [1, 0, 0, 0])
+    t = build_tables(load_runs([base, lan]))[0].frame
+    assert t.iloc[0]["Spatial"].startswith("75.0%") and t.iloc[0]["Spatial (Sem)"].startswith("25.0%")
+    assert "Spatial (Pos)" not in t  # nobody ran it
+
+
 def test_published_rows_add_up_to_the_leaderboard_totals():
     df = pd.read_csv(reference_path("libero_pro.csv"))
     assert list(df.columns) == ["method", "split", "success", "source"]

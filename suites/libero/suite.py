@@ -19,17 +19,20 @@ _SUITE_COLUMNS = {"libero_spatial": ("Spatial", "spatial"), "libero_object": ("O
                   "libero_goal": ("Goal", "goal"), "libero_10": ("Long", "long")}
 # LIBERO-PRO's names of its perturbation families (its leaderboard's Obj / Pos / Sem / Task columns).
 _PRO_TITLES = {"object": "Obj", "swap": "Pos", "lan": "Sem", "task": "Task"}
+_PRO_SPLIT_TITLES = {s: f"{_SUITE_COLUMNS[T.base_split(s)][0]} ({_PRO_TITLES[T.family(s)]})" for s in T.PRO_SPLITS}
 LIBERO_REPORT = ReportLayout(
     tables=(
         Table("libero", "LIBERO: success rate per suite", reference=True,
               notes=("Average = mean of the four suites.",),
               columns=(*(Column(title, split=split, reference=ref) for split, (title, ref) in _SUITE_COLUMNS.items()),
                        Column("Average", "mean", of=tuple(t for t, _ in _SUITE_COLUMNS.values()), reference="average"),
-                       Column("LIBERO-90", split="libero_90"))),
+                       Column("LIBERO-90", split="libero_90"),
+                       # one column per LIBERO-PRO split; a split nobody ran has no column
+                       *(Column(title, split=split) for split, title in _PRO_SPLIT_TITLES.items()))),
         Table("libero_per_task", "LIBERO: success per task", kind="per_task", split_column="Suite"),
     ),
     split_titles={**{s: t for s, (t, _) in _SUITE_COLUMNS.items()}, "libero_90": "LIBERO-90",
-                  **{s: f"{_SUITE_COLUMNS[T.base_split(s)][0]} ({_PRO_TITLES[T.family(s)]})" for s in T.PRO_SPLITS}},
+                  **_PRO_SPLIT_TITLES},
     reference_csv="libero.csv",
     plots=("rates", "breakdown"), plot_reference=("UD-VLA",),
     split_groups=(("standard", P.STANDARD_SPLITS),
