@@ -114,7 +114,7 @@ def test_expert_solves_a_pick_and_place_task_and_limits_hold(suite, spec):
 
 
 def test_expert_refuses_goals_it_cannot_do(suite):
-    drawer = suite.episodes("libero_goal")[0]  # open the middle drawer
+    drawer = suite.episodes("libero_10")[9 * 50]  # the mug in the microwave and close it: no door skill
     env = suite.make_env(EnvConfig(cameras=(), privileged=True))
     try:
         obs = env.reset(drawer)

@@ -1,4 +1,5 @@
-"""Simulator ground truth for privileged (scripted) policies: object/fixture poses, region sites, joints, goal."""
+"""Simulator ground truth for privileged (scripted) policies: object/fixture poses, region sites, articulated
+fixture joints with their handles, the goal and which of its predicates hold now."""
 from __future__ import annotations
 
 from typing import Any
@@ -39,10 +40,59 @@ def boxes(m, d, root: int) -> tuple[np.ndarray, np.ndarray]:
     return np.stack([pts.min(0), pts.max(0)]), np.stack([local.min(0), local.max(0)])
 
 
+def _geom_box(m, d, g: int) -> np.ndarray:
+    centre, half = m.geom_aabb[g, :3], m.geom_aabb[g, 3:]
+    pts = d.geom_xpos[g] + (centre + _CORNERS * half) @ d.geom_xmat[g].reshape(3, 3).T
+    return np.stack([pts.min(0), pts.max(0)])
+
+
+def _ranges(obj, kind: str) -> list[float] | None:
+    art = (getattr(obj, "object_properties", None) or {}).get("articulation", {})
+    r = art.get(f"default_{kind}_ranges")
+    return [float(x) for x in r] if r else None
+
+
+def articulation(env, joint: str, owner: str) -> dict[str, Any]:
+    """A fixture's slide/hinge joint: value, world axis and anchor, the owner's open/close/turn-on ranges,
+    and its handle: the geoms of the moving body that stick out furthest along the opening direction
+    (drawers) or rise highest (knobs), as a world box."""
+    m, d = env.sim.model._model, env.sim.data._data
+    jid = env.sim.model.joint_name2id(joint)
+    body = int(m.jnt_bodyid[jid])
+    xmat = d.xmat[body].reshape(3, 3)
+    axis = xmat @ m.jnt_axis[jid]
+    obj = env.fixtures_dict.get(owner) or env.objects_dict.get(owner)
+    entry: dict[str, Any] = {
+        "type": {2: "slide", 3: "hinge"}.get(int(m.jnt_type[jid]), "other"),
+        "qpos": float(d.qpos[m.jnt_qposadr[jid]]),
+        "axis": np.array(axis),
+        "anchor": np.array(d.xpos[body] + xmat @ m.jnt_pos[jid]),
+        "range": np.array(m.jnt_range[jid]),
+        "owner": owner,
+    }
+    for kind in ("open", "close", "turnon", "turnoff"):
+        entry[f"{kind}_ranges"] = _ranges(obj, kind)
+    geoms = _subtree_geoms(m, body)
+    if len(geoms):
+        gb = np.stack([_geom_box(m, d, g) for g in geoms])
+        if entry["type"] == "slide" and entry["open_ranges"]:
+            u = axis * np.sign(np.mean(entry["open_ranges"]))  # the drawer moves by qpos * axis
+            u = np.array([u[0], u[1], 0.0]) / (np.linalg.norm(u[:2]) + 1e-9)
+            reach = np.max(gb @ u, axis=1)
+            pick = reach >= reach.max() - 0.008
+            entry["open_dir"] = u
+        else:  # a knob: its highest part
+            pick = gb[:, 1, 2] >= gb[:, 1, 2].max() - 0.012
+        entry["handle"] = np.stack([gb[pick, 0].min(0), gb[pick, 1].max(0)])
+        entry["box"] = np.stack([gb[:, 0].min(0), gb[:, 1].max(0)])
+    return entry
+
+
 def privileged_state(env) -> dict[str, Any]:
     """``env`` is LIBERO's inner robosuite env (``ControlEnv.env``)."""
     sim, model = env.sim, env.sim.model
     objects: dict[str, Any] = {}
+    articulations: dict[str, Any] = {}
     for name, body_id in env.obj_body_id.items():
         fixture = name in env.fixtures_dict
         obj = env.fixtures_dict[name] if fixture else env.objects_dict[name]
@@ -59,7 +109,9 @@ def privileged_state(env) -> dict[str, Any]:
             try:
                 joints[j] = float(sim.data.qpos[model.get_joint_qpos_addr(j)])
             except Exception:  # free joints have a 7-d address range; not needed here
-                pass
+                continue
+            if fixture:
+                articulations[j] = articulation(env, j, name)
         entry["joints"] = joints
         objects[name] = entry
     sites: dict[str, Any] = {}
@@ -73,7 +125,9 @@ def privileged_state(env) -> dict[str, Any]:
             "xmat": np.array(sim.data.site_xmat[sid]).reshape(3, 3),
             "size": np.array(model.site_size[sid]),
             "parent": getattr(site, "parent_name", None),
+            "joints": list(getattr(site, "joints", None) or []),
         }
+    goal = [list(g) for g in env.parsed_problem["goal_state"]]
     robot = env.robots[0]
     left = sim.data.body_xpos[model.body_name2id("gripper0_leftfinger")]
     right = sim.data.body_xpos[model.body_name2id("gripper0_rightfinger")]
@@ -81,7 +135,9 @@ def privileged_state(env) -> dict[str, Any]:
     return {
         "objects": objects,
         "sites": sites,
-        "goal": [list(g) for g in env.parsed_problem["goal_state"]],
+        "goal": goal,
+        "goal_holds": [bool(env._eval_predicate(g)) for g in goal],
+        "articulations": articulations,
         "obj_of_interest": list(env.obj_of_interest),
         "eef_pos": np.array(sim.data.site_xpos[robot.eef_site_id]),
         "finger_axis": axis / (np.linalg.norm(axis) + 1e-9),

@@ -1,0 +1,568 @@
+"""Motion primitives of the scripted LIBERO expert, shared by its plans.
+
+A ``Skill`` achieves one BDDL predicate through the 7-d OSC delta interface, as a small closed-loop state
+machine (``phase``) over privileged state: ``PickPlace`` (On / In: align, descend, grasp, lift, carry, lower,
+release), ``PullHandle`` (Open a drawer: grasp its handle with the hand level, pull along the slide),
+``PushHandle`` (Close a drawer: push its handle home), ``TurnKnob`` (Turnon / Turnoff a stove: pinch the
+knob's bar and turn the wrist), ``PushObject`` (On a table region the object can slide to, e.g. "push the
+plate"). ``step`` returns the next action, or None once the skill has finished (its predicate holds and the
+hand is clear, or it gave up). Every skill keeps its state on itself; the expert builds new ones per episode.
+"""
+from __future__ import annotations
+
+from typing import Any
+
+import numpy as np
+from scipy.spatial.transform import Rotation
+
+POS_SCALE, ROT_SCALE = 0.05, 0.5  # OSC_POSE: metres / radians per action unit
+OPEN, CLOSE, HOLD = -1.0, 1.0, 0.0  # HOLD: the finger command stays where it is
+PRECLOSE_STEPS = 5  # finger command -1 -> +0.25: fingertips settle about 5 cm apart
+MAX_OPENING = 0.075  # usable finger opening of the Panda gripper (m)
+CLOSED_ON_NOTHING = 0.003  # finger joint gap (m) below which the hand holds nothing
+MAX_ATTEMPTS = 4
+FINGER_REACH = 0.048  # fingertip distance from the hand centre when open
+DOWN = np.array([0.0, 0.0, -1.0])
+UP = np.array([0.0, 0.0, 1.0])
+
+
+# -- geometry and control helpers -----------------------------------------------------------------
+def hand_rotation(finger_axis: np.ndarray, pointing: np.ndarray = DOWN) -> np.ndarray:
+    """Hand frame whose fingers point along ``pointing`` and close along ``finger_axis`` (made orthogonal)."""
+    z = np.asarray(pointing, dtype=np.float64)
+    z = z / np.linalg.norm(z)
+    y = np.asarray(finger_axis, dtype=np.float64)
+    if np.allclose(z, DOWN):
+        y = np.array([y[0], y[1], 0.0])
+    y = y - (y @ z) * z
+    y /= np.linalg.norm(y)
+    return np.column_stack([np.cross(y, z), y, z])
+
+
+def flat(v: np.ndarray) -> np.ndarray:
+    v = np.array([v[0], v[1], 0.0], dtype=np.float64)
+    return v / (np.linalg.norm(v) + 1e-9)
+
+
+def move(ctx, target, axis, grip, max_speed: float = 1.0, pointing=DOWN, gain: float | None = None) -> np.ndarray:
+    """P-control of the hand towards ``target`` (m, world) and the hand frame ``hand_rotation(axis, pointing)``."""
+    k = ctx.gain if gain is None else gain
+    dpos = np.clip(k * (np.asarray(target) - ctx.eef) / POS_SCALE, -max_speed, max_speed)
+    err = Rotation.from_matrix(hand_rotation(axis, pointing) @ ctx.rot.T).as_rotvec()
+    drot = np.clip(k * err / ROT_SCALE, -1.0, 1.0)
+    return np.concatenate([dpos, drot, [grip]])
+
+
+def yaw_error(rot: np.ndarray, axis: np.ndarray) -> float:
+    return abs(float(np.arctan2(np.cross(rot[:, 1], axis)[2], rot[:, 1] @ axis)))
+
+
+def joint_state_holds(art: dict[str, Any], kind: str) -> bool:
+    """LIBERO's is_open / is_close / turn_on / turn_off of a joint, from the owner's ranges."""
+    q = art["qpos"]
+    if kind in ("open", "close"):
+        r_open = art["open_ranges"] or [0.1, 0.2]
+        negative = np.mean(r_open) < 0  # the opening direction of qpos
+        if kind == "open":
+            return q < max(r_open) if negative else q > min(r_open)
+        r = art["close_ranges"] or [0.0, 0.0]
+        return q > min(r) if negative else q < max(r)
+    if kind == "turnon":
+        return q >= min(art["turnon_ranges"] or [0.5])
+    return q < max(art["turnoff_ranges"] or [0.0])
+
+
+class Ctx:
+    """What a skill sees each step."""
+
+    def __init__(self, p, eef, rot, finger_gap, gain):
+        self.p, self.eef, self.rot, self.finger_gap, self.gain = p, eef, rot, finger_gap, gain
+
+
+class Skill:
+    name = "skill"
+
+    def __init__(self, goal_index: int | None):
+        self.goal_index = goal_index
+        self.phase = "start"
+        self.t_phase = 0
+        self.attempts = 0
+
+    def _set(self, phase: str) -> None:
+        self.phase, self.t_phase = phase, 0
+
+    def holds(self, p) -> bool:
+        return bool(p["goal_holds"][self.goal_index]) if self.goal_index is not None else self._holds(p)
+
+    def _holds(self, p) -> bool:
+        raise NotImplementedError
+
+    def step(self, ctx: Ctx) -> np.ndarray | None:
+        self.t_phase += 1
+        if self.phase == "done":
+            return None
+        return self._step(ctx)
+
+    def _retreat(self, ctx, grip=OPEN, steps: int = 12, direction=UP) -> np.ndarray | None:
+        """Back off along ``direction``; finish, or start again if the predicate does not hold."""
+        if self.t_phase > steps:
+            if self.holds(ctx.p):
+                self._set("done")
+                return None
+            self.attempts += 1
+            self._set("start" if self.attempts < MAX_ATTEMPTS else "done")
+        return move(ctx, ctx.eef + 0.1 * np.asarray(direction), ctx.rot[:, 1], grip, pointing=ctx.rot[:, 2])
+
+
+def joint_of_region(p, region: str) -> str | None:
+    """The articulated joint a region site (a drawer's inside) moves with, or the fixture's single joint."""
+    site = p["sites"].get(region)
+    if site and site.get("joints"):
+        return site["joints"][0]
+    owner = region if region in p["objects"] else None
+    if owner:
+        js = [j for j, a in p["articulations"].items() if a["owner"] == owner]
+        return js[0] if js else None
+    return None
+
+
+# -- pick and place -------------------------------------------------------------------------------
+class PickPlace(Skill):
+    """``on(obj, dest)`` / ``in(obj, region)``: align above the grasp point, descend, close, lift, carry over
+    the destination, lower, release, retreat; retries a failed grasp or a bad drop (``MAX_ATTEMPTS``)."""
+
+    name = "pick"
+
+    def __init__(self, goal_index, obj: str, dest: str, relation: str, preclose: bool = False):
+        super().__init__(goal_index)
+        self.obj, self.dest, self.relation, self.preclose = obj, dest, relation, preclose
+        self.grasp: dict[str, Any] = {}
+
+    def _step(self, ctx):
+        if self.phase == "start":
+            self.grasp = {}
+            self._set("align")
+        return self._pick_step(ctx.p, ctx.eef, ctx.rot, ctx)
+
+    # geometry
+    def _grasp_pose(self, p, rot: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Grasp point (eef target) and finger axis for the object to pick."""
+        o = p["objects"][self.obj]
+        lo, hi = o["aabb"]
+        llo, lhi = o["local_aabb"]
+        extent = lhi - llo
+        body = Rotation.from_quat(o["quat"]).as_matrix()
+        current = rot[:, 1]
+        centre = (lo + hi) / 2
+        height = hi[2] - lo[2]
+        if min(extent[0], extent[1]) > MAX_OPENING:  # wide and round (bowls): pinch the rim
+            # retries try the wall a quarter turn round, then the opposite sides (walls of a drawer, ...)
+            inside = any(f["is_fixture"] and np.all(centre > f["aabb"][0]) and np.all(centre < f["aabb"][1])
+                         for f in p["objects"].values())  # in a drawer: its front and the cabinet block one axis
+            turn, flip = [(0, 1), (1, 1), (0, -1), (1, -1)][(self.attempts + int(inside)) % 4]
+            axis = current if not turn else np.array([-current[1], current[0], 0.0])
+            radius = 0.5 * min(extent[0], extent[1]) - 0.012
+            # in the bowl's own frame, so a tilted bowl (e.g. resting on a ramekin) is pinched at its wall
+            u = body.T @ np.array([axis[0], axis[1], 0.0])
+            u[2] = 0.0
+            u /= np.linalg.norm(u) + 1e-9
+            rim = np.array([(llo[0] + lhi[0]) / 2, (llo[1] + lhi[1]) / 2, lhi[2] - 0.015])
+            points = {s: np.asarray(o["pos"]) + body @ (rim + s * radius * u) for s in (1.0, -1.0)}
+            if body[2, 2] < 0.995:  # tilted: take the raised side, where the inner finger has room
+                side = flip * (1.0 if points[1.0][2] >= points[-1.0][2] else -1.0)
+            else:
+                side = flip * self._clear_side(p, centre, axis, radius)
+            point = points[side]
+            if self.preclose:  # narrow the fingers so the inner one clears the bowl's floor
+                self.grasp["preclose"] = PRECLOSE_STEPS
+        else:  # close across the narrower horizontal side of the object's own box
+            short = 0 if extent[0] <= extent[1] else 1
+            axis = body[:, short]
+            point = centre.copy()
+            point[2] = max(lo[2] + 0.5 * height, hi[2] - 0.03) if height > 0.05 else lo[2] + 0.6 * height
+        axis = np.array([axis[0], axis[1], 0.0])
+        axis /= np.linalg.norm(axis) + 1e-9
+        if axis @ current < 0:  # the two fingers are symmetric: turn the shorter way
+            axis = -axis
+        return point, axis
+
+    def _clear_side(self, p, centre, axis, radius) -> float:
+        """The side (+1/-1 along the finger axis) whose outer fingertip is farther from everything else."""
+        best, best_gap = 1.0, -np.inf
+        for side in (1.0, -1.0):
+            tip = centre + side * (radius + FINGER_REACH) * axis
+            gap = np.inf
+            for name, o in p["objects"].items():
+                lo, hi = o["aabb"]
+                if name == self.obj or (o["is_fixture"] and np.all(centre > lo) and np.all(centre < hi)):
+                    continue  # the object itself, or the fixture it sits in (a drawer)
+                gap = min(gap, float(np.linalg.norm(np.maximum(0, np.maximum(lo[:2] - tip[:2], tip[:2] - hi[:2])))))
+            if gap > best_gap + 1e-6:
+                best, best_gap = side, gap
+        return best
+
+    def _destination(self, p) -> tuple[np.ndarray, float]:
+        """(x, y, z) to put the object's centre over, and the height its bottom must clear."""
+        dest = self.dest
+        if dest in p["objects"]:
+            lo, hi = p["objects"][dest]["aabb"]
+            return np.array([(lo[0] + hi[0]) / 2, (lo[1] + hi[1]) / 2, hi[2]]), float(hi[2])
+        site = p["sites"][dest]
+        pos = site["pos"]
+        parent = p["objects"].get(site["parent"]) if site.get("parent") else None
+        if self.relation == "in" and parent is not None:
+            if site.get("joints"):  # a drawer: drop onto its floor from just above its open part
+                return pos, float(pos[2] - abs(site["xmat"] @ site["size"])[2] + 0.02)
+            return pos, float(parent["aabb"][1][2])  # drop in from above the rim
+        top = float(pos[2] + site["size"][2])
+        return pos, top
+
+    @staticmethod
+    def _above(g: dict, eef: np.ndarray | None = None) -> np.ndarray:
+        if "above" not in g:
+            above = g["point"] + np.array([0, 0, 0.08])
+            above[2] = max(above[2], min(eef[2], g["point"][2] + 0.2))
+            g["above"] = above
+        return g["above"]
+
+    def _pick_step(self, p, eef, rot, ctx) -> np.ndarray:
+        g = self.grasp
+        o = p["objects"][self.obj]
+        obj_pos = np.asarray(o["pos"])
+        if self.phase == "align":
+            if not g:
+                point, axis = self._grasp_pose(p, rot)
+                g.update(point=point, axis=axis)
+            above = self._above(g, eef)
+            err = np.linalg.norm((above - eef)[:2])
+            if (err < 0.01 and yaw_error(rot, g["axis"]) < 0.08) or self.t_phase > 80:
+                self._set("preclose" if g.get("preclose") else "descend")
+            return move(ctx, above, g["axis"], OPEN)
+        if self.phase == "preclose":
+            if self.t_phase >= g["preclose"]:
+                self._set("descend")
+            return move(ctx, self._above(g), g["axis"], CLOSE)
+        if self.phase == "descend":
+            g.setdefault("z_hist", []).append(eef[2])
+            stalled = len(g["z_hist"]) > 8 and g["z_hist"][-8] - eef[2] < 0.004
+            if stalled and eef[2] - g["point"][2] > 0.015:  # resting on something: try another grasp
+                return self._retry(ctx)
+            if np.linalg.norm(g["point"] - eef) < 0.008 or self.t_phase > 40 or stalled:
+                self._set("close")
+            return move(ctx, g["point"], g["axis"], HOLD if g.get("preclose") else OPEN, max_speed=0.6)
+        if self.phase == "close":
+            if self.t_phase >= 12:
+                g["offset"] = eef - obj_pos  # hand-to-object offset, kept while carrying
+                self._set("lift")
+            return move(ctx, g["point"], g["axis"], CLOSE)
+        dest, clear = self._destination(p)
+        if "lift_z" not in g:
+            hand_to_bottom = eef[2] - float(o["aabb"][0][2])
+            g["lift_z"] = max(clear + 0.06 + hand_to_bottom, g["point"][2] + 0.10)
+        lift_z = g["lift_z"]
+        if self.phase in ("lift", "carry", "lower") and not self._holding(p, eef, ctx.finger_gap):
+            return self._retry(ctx)
+        if self.phase == "lift":
+            target = np.array([eef[0], eef[1], lift_z]) if self.t_phase > 1 else g["point"] + [0, 0, 0.1]
+            g.setdefault("lift_xy", eef[:2].copy())
+            target[:2] = g["lift_xy"]
+            if eef[2] > lift_z - 0.015 or self.t_phase > 50:
+                self._set("carry")
+            return move(ctx, target, g["axis"], CLOSE)
+        offset = eef - obj_pos  # follow the object as it sits in the hand now
+        over = np.array([dest[0] + offset[0], dest[1] + offset[1], lift_z])
+        if self.phase == "carry":
+            if np.linalg.norm((over - eef)[:2]) < 0.01 or self.t_phase > 80:
+                self._set("lower")
+            return move(ctx, over, g["axis"], CLOSE)
+        if self.phase == "lower":
+            bottom = float(o["aabb"][0][2])
+            release_z = eef[2] - (bottom - (clear + 0.02))
+            target = np.array([over[0], over[1], min(release_z, lift_z)])
+            g.setdefault("lower_hist", []).append(eef[2])
+            stalled = len(g["lower_hist"]) > 6 and g["lower_hist"][-6] - eef[2] < 0.003
+            if abs(bottom - (clear + 0.02)) < 0.008 or self.t_phase > 40 or stalled:
+                self._set("release")
+            return move(ctx, target, g["axis"], CLOSE)
+        if self.phase == "release":
+            if self.t_phase >= 10:
+                self._set("retreat")
+            return np.array([0, 0, 0, 0, 0, 0, OPEN], dtype=np.float64)
+        # retreat: up and away; if the goal is not met the object fell badly: try again
+        if self.t_phase > 15:
+            if self.holds(p):
+                self._set("done")
+                return None
+            self.grasp = {}
+            self.attempts += 1
+            self._set("align" if self.attempts < MAX_ATTEMPTS else "done")
+        return move(ctx, eef + np.array([0, 0, 0.1]), g.get("axis", rot[:, 1]), OPEN)
+
+    def _holding(self, p, eef, finger_gap) -> bool:
+        drift = np.linalg.norm(eef - np.asarray(p["objects"][self.obj]["pos"]) - self.grasp["offset"])
+        return bool(drift < 0.03 and finger_gap > CLOSED_ON_NOTHING)
+
+    def _retry(self, ctx) -> np.ndarray:
+        self.attempts += 1
+        self.grasp = {}
+        self._set("align" if self.attempts < MAX_ATTEMPTS else "done")
+        return move(ctx, ctx.eef + np.array([0, 0, 0.05]), ctx.rot[:, 1], OPEN)
+
+
+# -- articulated fixtures -------------------------------------------------------------------------
+class PullHandle(Skill):
+    """Open a drawer: hand level, fingers pointing into the cabinet and closing vertically across the handle
+    bar; pull along the slide until the joint is past LIBERO's open threshold; release and back off."""
+
+    name = "pull"
+
+    def __init__(self, goal_index, joint: str):
+        super().__init__(goal_index)
+        self.joint = joint
+
+    def _holds(self, p):
+        return joint_state_holds(p["articulations"][self.joint], "open")
+
+    def _step(self, ctx):
+        a = ctx.p["articulations"][self.joint]
+        u = flat(a["open_dir"])
+        lo, hi = a["handle"]
+        c = (lo + hi) / 2
+        point = c.copy()
+        point[:2] = c[:2] - u[:2] * 0.004  # the pads' centre a little behind the bar's middle
+        point += u * 0.0
+        vertical = UP
+        pointing = -u
+        if self.phase == "start":
+            if self.holds(ctx.p):
+                self._set("done")
+                return None
+            self._set("lift")
+        if self.phase == "lift":  # rise clear of the scene before turning the hand level
+            target = np.array([ctx.eef[0], ctx.eef[1], max(ctx.eef[2], hi[2] + 0.10)])
+            if ctx.eef[2] > hi[2] + 0.08 or self.t_phase > 30:
+                self._set("align")
+            return move(ctx, target, ctx.rot[:, 1], OPEN)
+        if self.phase == "align":  # in front of the handle, level, at its height
+            front = point + u * 0.12
+            err = np.linalg.norm(front - ctx.eef)
+            rot_err = np.linalg.norm(Rotation.from_matrix(hand_rotation(vertical, pointing) @ ctx.rot.T).as_rotvec())
+            if (err < 0.01 and rot_err < 0.08) or self.t_phase > 90:
+                self._set("approach")
+            target = front if rot_err < 0.5 else np.array([front[0], front[1], max(front[2], ctx.eef[2])]) + u * 0.05
+            return move(ctx, target, vertical, OPEN, pointing=pointing, max_speed=0.7)
+        if self.phase == "approach":
+            if np.linalg.norm(point - ctx.eef) < 0.006 or self.t_phase > 40:
+                self._set("close")
+            return move(ctx, point, vertical, OPEN, pointing=pointing, max_speed=0.5)
+        if self.phase == "close":
+            if self.t_phase >= 10:
+                self._set("pull")
+                self.start_q = a["qpos"]
+            return move(ctx, point, vertical, CLOSE, pointing=pointing)
+        if self.phase == "pull":
+            lim = a["range"]
+            done = self.holds(ctx.p) and abs(a["qpos"] - (lim[0] if np.mean(a["open_ranges"]) < 0 else lim[1])) < 0.012
+            if done or self.t_phase > 80:
+                self._set("release")
+            return move(ctx, point + u * 0.05, vertical, CLOSE, pointing=pointing, max_speed=0.5)
+        if self.phase == "release":
+            if self.t_phase >= 8:
+                self._set("retreat")
+            return move(ctx, ctx.eef, vertical, OPEN, pointing=pointing)
+        if self.phase == "retreat":
+            if self.t_phase > 8:
+                if self.holds(ctx.p):
+                    self._set("unlevel")
+                else:
+                    self.attempts += 1
+                    self._set("lift" if self.attempts < MAX_ATTEMPTS else "unlevel")
+            return move(ctx, ctx.eef + u * 0.06 + UP * 0.03, vertical, OPEN, pointing=pointing, max_speed=0.4)
+        if self.phase == "unlevel":  # point the hand down again, clear of the drawer, for what comes next
+            side = flat(np.cross(DOWN, ctx.rot[:, 0]))  # the least turn: keep the hand's x axis
+            rot_err = np.linalg.norm(Rotation.from_matrix(hand_rotation(side) @ ctx.rot.T).as_rotvec())
+            if rot_err < 0.1 or self.t_phase > 40:
+                self._set("done" if self.holds(ctx.p) or self.attempts >= MAX_ATTEMPTS else "lift")
+                return None if self.phase == "done" else move(ctx, ctx.eef, side, OPEN)
+            target = np.array([ctx.eef[0], ctx.eef[1], max(ctx.eef[2], hi[2] + 0.08)])
+            return move(ctx, target, side, OPEN, max_speed=0.5)
+        return None
+
+
+class PushHandle(Skill):
+    """Close a drawer: hand down, fingers closed and in line with the handle bar, at the bar's height in
+    front of it; push along the slide until LIBERO's close check holds; back off."""
+
+    name = "push-drawer"
+
+    def __init__(self, goal_index, joint: str):
+        super().__init__(goal_index)
+        self.joint = joint
+
+    def _holds(self, p):
+        return joint_state_holds(p["articulations"][self.joint], "close")
+
+    def _step(self, ctx):
+        a = ctx.p["articulations"][self.joint]
+        u = flat(a["open_dir"])
+        lo, hi = a["handle"]
+        c = (lo + hi) / 2
+        outer = max(lo @ u, hi @ u)  # the bar's front face along the opening direction
+        along = np.array([-u[1], u[0], 0.0])  # finger axis across the push: the closed fingers make a paddle
+        front = c + u * (outer - c @ u + 0.03)
+        front[2] = c[2]
+        if self.phase == "start":
+            if self.holds(ctx.p):
+                self._set("done")
+                return None
+            self._set("align")
+        if self.phase == "align":  # above the point in front of the handle
+            above = front + np.array([0, 0, 0.10])
+            if np.linalg.norm((above - ctx.eef)[:2]) < 0.01 or self.t_phase > 80:
+                self._set("descend")
+            return move(ctx, above, along, CLOSE)
+        if self.phase == "descend":
+            if np.linalg.norm(front - ctx.eef) < 0.01 or self.t_phase > 40:
+                self._set("push")
+            return move(ctx, front, along, CLOSE, max_speed=0.6)
+        if self.phase == "push":
+            if self.holds(ctx.p) and self.t_phase > 3:
+                self.hold_steps = getattr(self, "hold_steps", 0) + 1
+            if getattr(self, "hold_steps", 0) >= 3 or self.t_phase > 80:
+                self._set("retreat")
+            target = ctx.eef - u * 0.05
+            target[2] = c[2]
+            return move(ctx, target, along, CLOSE, max_speed=0.6)
+        if self.phase == "retreat":
+            return self._retreat(ctx, grip=CLOSE, direction=(u + UP) / np.sqrt(2))
+        return None
+
+
+class TurnKnob(Skill):
+    """Turn a knob (stove): pinch its bar from above and turn the wrist about the knob's axis until the joint
+    is past LIBERO's turn-on (or turn-off) threshold; release and lift."""
+
+    name = "knob"
+
+    def __init__(self, goal_index, joint: str, kind: str = "turnon"):
+        super().__init__(goal_index)
+        self.joint, self.kind = joint, kind
+
+    def _holds(self, p):
+        return joint_state_holds(p["articulations"][self.joint], self.kind)
+
+    def _step(self, ctx):
+        a = ctx.p["articulations"][self.joint]
+        lo, hi = a["handle"]
+        if self.phase == "start":
+            if self.holds(ctx.p):
+                self._set("done")
+                return None
+            ext = hi - lo
+            long_axis = np.array([1.0, 0, 0]) if ext[0] >= ext[1] else np.array([0, 1.0, 0])
+            axis = np.array([-long_axis[1], long_axis[0], 0.0])  # close across the bar
+            if axis @ ctx.rot[:, 1] < 0:
+                axis = -axis
+            anchor = a["anchor"]
+            c = (lo + hi) / 2
+            self.point = np.array([anchor[0], anchor[1], hi[2] - 0.018]) if np.linalg.norm((c - anchor)[:2]) < 0.02 \
+                else np.array([c[0], c[1], hi[2] - 0.018])
+            self.axis0, self.angle = axis, 0.0
+            target = (a["turnon_ranges"] if self.kind == "turnon" else a["turnoff_ranges"]) or [0.5]
+            self.sign = 1.0 if np.mean(target) > a["qpos"] else -1.0
+            self.sign *= float(np.sign(a["axis"][2]) or 1.0)
+            self._set("align")
+        axis = Rotation.from_rotvec([0, 0, self.angle]).apply(self.axis0)
+        if self.phase == "align":
+            above = self.point + np.array([0, 0, 0.08])
+            if (np.linalg.norm((above - ctx.eef)[:2]) < 0.008 and yaw_error(ctx.rot, axis) < 0.06) or self.t_phase > 80:
+                self._set("descend")
+            return move(ctx, above, axis, OPEN)
+        if self.phase == "descend":
+            if np.linalg.norm(self.point - ctx.eef) < 0.006 or self.t_phase > 40:
+                self._set("close")
+            return move(ctx, self.point, axis, OPEN, max_speed=0.5)
+        if self.phase == "close":
+            if self.t_phase >= 10:
+                self._set("turn")
+            return move(ctx, self.point, axis, CLOSE)
+        if self.phase == "turn":
+            margin = 0.35 if self.kind == "turnon" else 0.0
+            q = a["qpos"]
+            lim = min(a["turnon_ranges"] or [0.5]) + margin
+            if (self.holds(ctx.p) and (self.kind != "turnon" or q >= lim)) or self.t_phase > 60:
+                self._set("release")
+            self.angle = float(np.clip(self.angle + self.sign * 0.06, -1.6, 1.6))
+            return move(ctx, self.point, Rotation.from_rotvec([0, 0, self.angle]).apply(self.axis0), CLOSE)
+        if self.phase == "release":
+            if self.t_phase >= 8:
+                self._set("retreat")
+            return move(ctx, self.point, axis, OPEN)
+        if self.phase == "retreat":
+            out = self._retreat(ctx)
+            if self.phase == "start":
+                self.angle = 0.0
+            return out
+        return None
+
+
+class PushObject(Skill):
+    """Slide a flat rimmed object (a plate) over the table onto a region: closed fingertips lowered inside it
+    near the rim facing the region, then moved towards the region so they press that rim from the inside
+    (re-aimed every step; re-placed when the object slips away); stop when LIBERO's On holds. From the inside
+    the hand needs no room around the object (a cabinet behind a plate does not block it)."""
+
+    name = "push"
+
+    def __init__(self, goal_index, obj: str, region: str):
+        super().__init__(goal_index)
+        self.obj, self.region = obj, region
+
+    def _geometry(self, p):
+        o = p["objects"][self.obj]
+        lo, hi = o["aabb"]
+        c = (lo + hi) / 2
+        goal = np.asarray(p["sites"][self.region]["pos"])
+        d = flat(goal - c)
+        half = 0.5 * float(min(hi[0] - lo[0], hi[1] - lo[1]))
+        return c, goal, d, half, float(lo[2]) + 0.009, float(hi[2])
+
+    def _step(self, ctx):
+        c, goal, d, half, z, top = self._geometry(ctx.p)
+        side = np.array([-d[1], d[0], 0.0])
+        inside = c + d * max(half - 0.04, 0.0)
+        inside[2] = z
+        if self.phase == "start":
+            if self.holds(ctx.p):
+                self._set("done")
+                return None
+            self._set("align")
+        if self.phase == "align":
+            above = inside.copy()
+            above[2] = top + 0.06
+            if np.linalg.norm((above - ctx.eef)[:2]) < 0.01 or self.t_phase > 80:
+                self._set("descend")
+            return move(ctx, above, side, CLOSE)
+        if self.phase == "descend":
+            if abs(ctx.eef[2] - z) < 0.006 or self.t_phase > 40:
+                self._set("push")
+            return move(ctx, inside, side, CLOSE, max_speed=0.6)
+        if self.phase == "push":
+            rel = ctx.eef - c
+            lateral = float(rel @ side)
+            if self.holds(ctx.p) and np.linalg.norm((goal - c)[:2]) < 0.015:
+                self._set("retreat")
+            elif abs(lateral) > 0.03 or np.linalg.norm(rel[:2]) > half + 0.01 or self.t_phase > 150:
+                self.attempts += 1
+                self._set("lift" if self.attempts < MAX_ATTEMPTS else "retreat")
+            remaining = float(np.linalg.norm((goal - c)[:2]))
+            target = c + d * (half + min(0.03, remaining)) - side * lateral
+            target[2] = z
+            return move(ctx, target, side, CLOSE, max_speed=0.7)
+        if self.phase == "lift":
+            if ctx.eef[2] > top + 0.04 or self.t_phase > 20:
+                self._set("align")
+            return move(ctx, np.array([ctx.eef[0], ctx.eef[1], top + 0.07]), side, CLOSE)
+        if self.phase == "retreat":
+            return self._retreat(ctx, grip=CLOSE)
+        return None

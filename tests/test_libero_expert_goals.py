@@ -1,0 +1,74 @@
+"""The LIBERO expert's goal families, one real short rollout each (physics only): open a drawer, push a plate,
+turn a stove knob, and a two-predicate goal (turn the stove on, then put the moka pot on it)."""
+from __future__ import annotations
+
+import importlib.util
+
+import pytest
+
+if importlib.util.find_spec("robosuite") is None or importlib.util.find_spec("libero") is None:
+    pytest.skip("LIBERO is not installed (pip install -e '.[libero]')", allow_module_level=True)
+pytestmark = pytest.mark.libero
+
+from vla_bench.registry import make_policy, make_suite  # noqa: E402
+from vla_bench.suite import EnvConfig  # noqa: E402
+from vla_bench.suites.libero import motions as M  # noqa: E402
+
+
+@pytest.fixture(scope="module")
+def suite():
+    return make_suite("libero")
+
+
+@pytest.fixture(scope="module")
+def env(suite):
+    env = suite.make_env(EnvConfig(cameras=(), privileged=True))
+    yield env
+    env.close()
+
+
+def _episode(suite, split, task, k):
+    return next(e for e in suite.episodes(split)
+                if e.init_state["task_id"] == task and e.init_state["init_state_index"] == k)
+
+
+def _rollout(env, spec):
+    policy = make_policy("libero-expert")
+    obs = env.reset(spec)
+    policy.reset(spec, env.action_spec)
+    skills = None
+    for _ in range(spec.max_steps):
+        res = env.step(env.action_spec.validate(policy.act(obs))[0])
+        skills = skills or [type(s).__name__ for s in policy.skills]
+        obs = res.obs
+        if res.done:
+            break
+    return res, obs, skills
+
+
+@pytest.mark.parametrize("split,task,k,skills", [
+    ("libero_goal", 0, 0, ["PullHandle"]),  # open the middle drawer of the cabinet
+    ("libero_goal", 5, 2, ["PushObject"]),  # push the plate to the front of the stove
+    ("libero_goal", 7, 0, ["TurnKnob"]),  # turn on the stove
+    ("libero_10", 2, 0, ["TurnKnob", "PickPlace"]),  # turn on the stove and put the moka pot on it
+], ids=["drawer", "push", "knob", "two-step"])
+def test_expert_goal_family(suite, env, split, task, k, skills):
+    spec = _episode(suite, split, task, k)
+    res, obs, planned = _rollout(env, spec)
+    assert planned == skills
+    assert res.success and obs.privileged["success"] and all(obs.privileged["goal_holds"])
+
+
+def test_plan_orders_open_before_placing_and_closing_last(suite, env):
+    """In(bowl, drawer) with the drawer shut opens it first; Close comes after the placement."""
+    obs = env.reset(_episode(suite, "libero_goal", 3, 0))  # open the top drawer and put the bowl inside
+    from vla_bench.suites.libero.expert import plan_for
+
+    plan = plan_for(obs.privileged["goal"], obs.privileged)
+    assert [type(s).__name__ for s in plan] == ["PullHandle", "PickPlace"]
+    assert plan[0].goal_index is None and plan[0].joint == "wooden_cabinet_1_top_level"
+    p = dict(obs.privileged, goal=[["close", "wooden_cabinet_1_top_region"], ["in", "akita_black_bowl_1",
+                                                                              "wooden_cabinet_1_top_region"]])
+    assert [type(s).__name__ for s in plan_for(p["goal"], p)] == ["PullHandle", "PickPlace", "PushHandle"]
+    art = obs.privileged["articulations"]["wooden_cabinet_1_top_level"]
+    assert not M.joint_state_holds(art, "open")  # (LIBERO counts a drawer closed only at qpos > 0)
