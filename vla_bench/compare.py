@@ -361,7 +361,9 @@ def newcombe_unpaired(ka: int, na: int, kb: int, nb: int, z: float = Z95) -> tup
     la, ua = wilson(ka, na, z)
     lb, ub = wilson(kb, nb, z)
     d = pb - pa
-    return max(-1.0, d - math.sqrt((pb - lb) ** 2 + (ua - pa) ** 2)), min(1.0, d + math.sqrt((ub - pb) ** 2 + (pa - la) ** 2))
+    lower = math.sqrt((pb - lb) ** 2 + (ua - pa) ** 2)
+    upper = math.sqrt((ub - pb) ** 2 + (pa - la) ** 2)
+    return max(-1.0, d - lower), min(1.0, d + upper)
 
 
 def fisher_exact(ka: int, na: int, kb: int, nb: int) -> float:
@@ -415,9 +417,8 @@ def check_robustness_runs(base: Run, perturbed: list[Run]) -> None:
                                 f"{r.manifest.get('policy_config')}, the base run {base.path} "
                                 f"{base.manifest.get('policy')!r} {base.manifest.get('policy_config')}; "
                                 "a robustness table is about one policy")
-        for key in ("suite_options", "deviations"):
-            va, vb = base.manifest.get(key) or ({} if key == "suite_options" else []), \
-                r.manifest.get(key) or ({} if key == "suite_options" else [])
+        for key, empty in (("suite_options", {}), ("deviations", [])):
+            va, vb = base.manifest.get(key) or empty, r.manifest.get(key) or empty
             if va != vb:
                 raise VlaBenchError(f"robustness: {key} differ (their numbers are not measured the same way): "
                                     f"base {base.path}: {va}; {r.path}: {vb}")
@@ -489,10 +490,10 @@ def robustness_table(base: Run, perturbed: list[Run], reference: bool = True) ->
     """One policy on a base split and its perturbations: base success, each perturbed success and the drop."""
     check_robustness_runs(base, perturbed)
     rows = [robustness_row(base, r) for r in perturbed]
-    ref, src = _reference_rows(base, [base.manifest.get("split")] + [r["split"] for r in rows]) if reference else ([], None)
-    return Robustness(base, list(perturbed), {**_rate(base.results),
-                                              "errors": sum(e.error is not None for e in base.results)},
-                      rows, ref, src)
+    splits = [base.manifest.get("split")] + [r["split"] for r in rows]
+    ref, src = _reference_rows(base, splits) if reference else ([], None)
+    stats = {**_rate(base.results), "errors": sum(e.error is not None for e in base.results)}
+    return Robustness(base, list(perturbed), stats, rows, ref, src)
 
 
 def robustness_paths(base: str | Path, perturbed: list[str | Path], reference: bool = True) -> Robustness:
