@@ -58,7 +58,8 @@ def plan_for(goal: list[list[str]], p: dict, preclose: bool = False) -> list[M.S
             joint = M.joint_of_region(p, dest) if site is not None and site.get("joints") else None
             if kind == "in" and joint and not M.joint_state_holds(p["articulations"][joint], "open") \
                     and not any(isinstance(s, M.PullHandle) and s.joint == joint for s in first):
-                first.append(M.PullHandle(None, joint))
+                nudge = M.clear_drawer_sweep(p, joint, obj)  # the drawer would open over the object
+                first.extend(([nudge] if nudge else []) + [M.PullHandle(None, joint)])
             middle.append(M.PickPlace(i, obj, dest, kind, preclose=preclose))
         else:
             return None

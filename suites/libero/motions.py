@@ -24,6 +24,7 @@ MAX_ATTEMPTS = 4
 FINGER_REACH = 0.048  # fingertip distance from the hand centre when open
 DOWN = np.array([0.0, 0.0, -1.0])
 UP = np.array([0.0, 0.0, 1.0])
+TILT = 0.8  # PushHandle: horizontal lean of the fingers per unit down
 
 
 # -- geometry and control helpers -----------------------------------------------------------------
@@ -127,6 +128,43 @@ def joint_of_region(p, region: str) -> str | None:
 
 
 # -- pick and place -------------------------------------------------------------------------------
+def _within(bottom: np.ndarray, centre: np.ndarray, f: dict) -> bool:
+    """An object (bottom corner, centre) sits inside a fixture (a drawer), not on the table beside it (an open
+    drawer's box reaches over the table)."""
+    lo, hi = f["aabb"]
+    return bool(f["is_fixture"] and np.all(centre > lo) and np.all(centre < hi) and bottom[2] > lo[2] + 0.005)
+
+
+def _hand_hits_open_drawer(p, point: np.ndarray, axis: np.ndarray) -> bool:
+    """Would the hand (pointing down, fingers along ``axis``, about 21 x 7 cm) at ``point`` overlap an open
+    drawer standing higher than the hand's underside?"""
+    a = flat(axis)
+    b = np.array([-a[1], a[0], 0.0])
+    pts = [point[:2] + s * 0.105 * a[:2] + t * 0.035 * b[:2] for s in np.linspace(-1, 1, 7) for t in (-1, 0, 1)]
+    for art in p["articulations"].values():
+        if art["type"] != "slide" or abs(art["qpos"]) < 0.02 or "box" not in art:
+            continue
+        lo, hi = art["box"]
+        if hi[2] > point[2] + 0.02 and any(np.all(q > lo[:2] - 0.005) and np.all(q < hi[:2] + 0.005) for q in pts):
+            return True
+    return False
+
+
+def travel_height(p, start: np.ndarray, goal: np.ndarray) -> float:
+    """Height to keep while moving between two points: above any open drawer the straight path passes."""
+    z = -np.inf
+    for a in p["articulations"].values():
+        if a["type"] != "slide" or abs(a["qpos"]) < 0.02 or "box" not in a:
+            continue
+        lo, hi = a["box"][0][:2] - 0.06, a["box"][1][:2] + 0.06
+        for t in np.linspace(0.0, 1.0, 11):
+            q = start[:2] + t * (goal[:2] - start[:2])
+            if np.all(q > lo) and np.all(q < hi):
+                z = max(z, float(a["box"][1][2]) + 0.06)
+                break
+    return z
+
+
 class PickPlace(Skill):
     """``on(obj, dest)`` / ``in(obj, region)``: align above the grasp point, descend, close, lift, carry over
     the destination, lower, release, retreat; retries a failed grasp or a bad drop (``MAX_ATTEMPTS``)."""
@@ -157,22 +195,30 @@ class PickPlace(Skill):
         height = hi[2] - lo[2]
         if min(extent[0], extent[1]) > MAX_OPENING:  # wide and round (bowls): pinch the rim
             # retries try the wall a quarter turn round, then the opposite sides (walls of a drawer, ...)
-            inside = any(f["is_fixture"] and np.all(centre > f["aabb"][0]) and np.all(centre < f["aabb"][1])
-                         for f in p["objects"].values())  # in a drawer: its front and the cabinet block one axis
-            turn, flip = [(0, 1), (1, 1), (0, -1), (1, -1)][(self.attempts + int(inside)) % 4]
-            axis = current if not turn else np.array([-current[1], current[0], 0.0])
+            inside = any(_within(lo, centre, f) for f in p["objects"].values())
+            # in a drawer: its front and the cabinet block one axis
+            order = [(0, 1), (1, 1), (0, -1), (1, -1)]
+            first = (self.attempts + int(inside)) % 4
             radius = 0.5 * min(extent[0], extent[1]) - 0.012
-            # in the bowl's own frame, so a tilted bowl (e.g. resting on a ramekin) is pinched at its wall
-            u = body.T @ np.array([axis[0], axis[1], 0.0])
-            u[2] = 0.0
-            u /= np.linalg.norm(u) + 1e-9
             rim = np.array([(llo[0] + lhi[0]) / 2, (llo[1] + lhi[1]) / 2, lhi[2] - 0.015])
-            points = {s: np.asarray(o["pos"]) + body @ (rim + s * radius * u) for s in (1.0, -1.0)}
-            if body[2, 2] < 0.995:  # tilted: take the raised side, where the inner finger has room
-                side = flip * (1.0 if points[1.0][2] >= points[-1.0][2] else -1.0)
-            else:
-                side = flip * self._clear_side(p, centre, axis, radius)
-            point = points[side]
+            choice = None
+            for n in range(4 if not inside else 1):  # skip grasps whose hand would hit an open drawer
+                turn, flip = order[(first + n) % 4]
+                axis = current if not turn else np.array([-current[1], current[0], 0.0])
+                # in the bowl's own frame, so a tilted bowl (e.g. resting on a ramekin) is pinched at its wall
+                u = body.T @ np.array([axis[0], axis[1], 0.0])
+                u[2] = 0.0
+                u /= np.linalg.norm(u) + 1e-9
+                points = {s: np.asarray(o["pos"]) + body @ (rim + s * radius * u) for s in (1.0, -1.0)}
+                if body[2, 2] < 0.995:  # tilted: take the raised side, where the inner finger has room
+                    side = flip * (1.0 if points[1.0][2] >= points[-1.0][2] else -1.0)
+                else:
+                    side = flip * self._clear_side(p, centre, axis, radius)
+                choice = choice or (axis, points[side])
+                if not _hand_hits_open_drawer(p, points[side], axis):
+                    choice = (axis, points[side])
+                    break
+            axis, point = choice
             if self.preclose:  # narrow the fingers so the inner one clears the bowl's floor
                 self.grasp["preclose"] = PRECLOSE_STEPS
         else:  # close across the narrower horizontal side of the object's own box
@@ -194,7 +240,7 @@ class PickPlace(Skill):
             gap = np.inf
             for name, o in p["objects"].items():
                 lo, hi = o["aabb"]
-                if name == self.obj or (o["is_fixture"] and np.all(centre > lo) and np.all(centre < hi)):
+                if name == self.obj or _within(p["objects"][self.obj]["aabb"][0], centre, o):
                     continue  # the object itself, or the fixture it sits in (a drawer)
                 gap = min(gap, float(np.linalg.norm(np.maximum(0, np.maximum(lo[:2] - tip[:2], tip[:2] - hi[:2])))))
             if gap > best_gap + 1e-6:
@@ -235,6 +281,9 @@ class PickPlace(Skill):
                 g.update(point=point, axis=axis)
             above = self._above(g, eef)
             err = np.linalg.norm((above - eef)[:2])
+            if err > 0.03:  # on the way: stay above an open drawer in between
+                above = above.copy()
+                above[2] = max(above[2], travel_height(p, eef, above))
             if (err < 0.01 and yaw_error(rot, g["axis"]) < 0.08) or self.t_phase > 80:
                 self._set("preclose" if g.get("preclose") else "descend")
             return move(ctx, above, g["axis"], OPEN)
@@ -340,7 +389,7 @@ class PullHandle(Skill):
             self._set("lift")
         if self.phase == "lift":  # rise clear of the scene before turning the hand level
             target = np.array([ctx.eef[0], ctx.eef[1], max(ctx.eef[2], hi[2] + 0.10)])
-            if ctx.eef[2] > hi[2] + 0.08 or self.t_phase > 30:
+            if ctx.eef[2] > hi[2] + 0.05 or self.t_phase > 30:
                 self._set("align")
             return move(ctx, target, ctx.rot[:, 1], OPEN)
         if self.phase == "align":  # in front of the handle, level, at its height
@@ -350,11 +399,11 @@ class PullHandle(Skill):
             if (err < 0.01 and rot_err < 0.08) or self.t_phase > 90:
                 self._set("approach")
             target = front if rot_err < 0.5 else np.array([front[0], front[1], max(front[2], ctx.eef[2])]) + u * 0.05
-            return move(ctx, target, vertical, OPEN, pointing=pointing, max_speed=0.7)
+            return move(ctx, target, vertical, OPEN, pointing=pointing, max_speed=1.0)
         if self.phase == "approach":
             if np.linalg.norm(point - ctx.eef) < 0.006 or self.t_phase > 40:
                 self._set("close")
-            return move(ctx, point, vertical, OPEN, pointing=pointing, max_speed=0.5)
+            return move(ctx, point, vertical, OPEN, pointing=pointing, max_speed=0.7)
         if self.phase == "close":
             if self.t_phase >= 10:
                 self._set("pull")
@@ -365,9 +414,9 @@ class PullHandle(Skill):
             done = self.holds(ctx.p) and abs(a["qpos"] - (lim[0] if np.mean(a["open_ranges"]) < 0 else lim[1])) < 0.012
             if done or self.t_phase > 80:
                 self._set("release")
-            return move(ctx, point + u * 0.05, vertical, CLOSE, pointing=pointing, max_speed=0.5)
+            return move(ctx, point + u * 0.05, vertical, CLOSE, pointing=pointing, max_speed=0.8)
         if self.phase == "release":
-            if self.t_phase >= 8:
+            if self.t_phase >= 5:
                 self._set("retreat")
             return move(ctx, ctx.eef, vertical, OPEN, pointing=pointing)
         if self.phase == "retreat":
@@ -381,7 +430,7 @@ class PullHandle(Skill):
         if self.phase == "unlevel":  # point the hand down again, clear of the drawer, for what comes next
             side = flat(np.cross(DOWN, ctx.rot[:, 0]))  # the least turn: keep the hand's x axis
             rot_err = np.linalg.norm(Rotation.from_matrix(hand_rotation(side) @ ctx.rot.T).as_rotvec())
-            if rot_err < 0.1 or self.t_phase > 40:
+            if rot_err < 0.15 or self.t_phase > 40:
                 self._set("done" if self.holds(ctx.p) or self.attempts >= MAX_ATTEMPTS else "lift")
                 return None if self.phase == "done" else move(ctx, ctx.eef, side, OPEN)
             target = np.array([ctx.eef[0], ctx.eef[1], max(ctx.eef[2], hi[2] + 0.08)])
@@ -411,6 +460,7 @@ class PushHandle(Skill):
         along = np.array([-u[1], u[0], 0.0])  # finger axis across the push: the closed fingers make a paddle
         front = c + u * (outer - c @ u + 0.03)
         front[2] = c[2]
+        tilt = DOWN - u * TILT  # fingers lean into the push: the wrist and forearm stay back and high
         if self.phase == "start":
             if self.holds(ctx.p):
                 self._set("done")
@@ -420,11 +470,11 @@ class PushHandle(Skill):
             above = front + np.array([0, 0, 0.10])
             if np.linalg.norm((above - ctx.eef)[:2]) < 0.01 or self.t_phase > 80:
                 self._set("descend")
-            return move(ctx, above, along, CLOSE)
+            return move(ctx, above, along, CLOSE, pointing=tilt)
         if self.phase == "descend":
             if np.linalg.norm(front - ctx.eef) < 0.01 or self.t_phase > 40:
                 self._set("push")
-            return move(ctx, front, along, CLOSE, max_speed=0.6)
+            return move(ctx, front, along, CLOSE, max_speed=0.6, pointing=tilt)
         if self.phase == "push":
             if self.holds(ctx.p) and self.t_phase > 3:
                 self.hold_steps = getattr(self, "hold_steps", 0) + 1
@@ -432,7 +482,7 @@ class PushHandle(Skill):
                 self._set("retreat")
             target = ctx.eef - u * 0.05
             target[2] = c[2]
-            return move(ctx, target, along, CLOSE, max_speed=0.6)
+            return move(ctx, target, along, CLOSE, max_speed=0.6, pointing=tilt)
         if self.phase == "retreat":
             return self._retreat(ctx, grip=CLOSE, direction=(u + UP) / np.sqrt(2))
         return None
@@ -566,3 +616,88 @@ class PushObject(Skill):
         if self.phase == "retreat":
             return self._retreat(ctx, grip=CLOSE)
         return None
+
+
+class Nudge(PushObject):
+    """Slide an object a few centimetres over the table to ``goal_xy``, pushing its side from outside with the
+    closed hand low (clears the sweep of a drawer about to open over it)."""
+
+    name = "nudge"
+
+    def __init__(self, obj: str, goal_xy: np.ndarray):
+        super().__init__(None, obj, "")
+        self.goal_xy = np.asarray(goal_xy, dtype=np.float64)
+
+    def _holds(self, p):
+        o = p["objects"][self.obj]
+        c = (o["aabb"][0] + o["aabb"][1]) / 2
+        return bool(np.linalg.norm(c[:2] - self.goal_xy) < 0.012 or (c[:2] - self.goal_xy) @ self.d0 > 0)
+
+    def _geometry(self, p):
+        o = p["objects"][self.obj]
+        lo, hi = o["aabb"]
+        c = (lo + hi) / 2
+        goal = np.array([self.goal_xy[0], self.goal_xy[1], c[2]])
+        d = flat(goal - c)
+        if not hasattr(self, "d0"):
+            self.d0 = d[:2]
+        half = 0.5 * float(min(hi[0] - lo[0], hi[1] - lo[1]))
+        return c, goal, d, half, float(lo[2]) + 0.015, float(hi[2])
+
+    def _step(self, ctx):
+        c, goal, d, half, z, top = self._geometry(ctx.p)
+        side = np.array([-d[1], d[0], 0.0])
+        behind = c - d * (half + 0.02)
+        behind[2] = z
+        if self.phase == "start":
+            if self.holds(ctx.p):
+                self._set("done")
+                return None
+            self._set("align")
+        if self.phase == "align":
+            above = behind.copy()
+            above[2] = top + 0.05
+            if np.linalg.norm((above - ctx.eef)[:2]) < 0.01 or self.t_phase > 60:
+                self._set("descend")
+            return move(ctx, above, side, CLOSE)
+        if self.phase == "descend":
+            if abs(ctx.eef[2] - z) < 0.008 or self.t_phase > 30:
+                self._set("push")
+            return move(ctx, behind, side, CLOSE, max_speed=0.7)
+        if self.phase == "push":
+            if self.holds(ctx.p) or self.t_phase > 40:
+                self._set("retreat")
+            target = c - d * (half - 0.02)
+            target[2] = z
+            return move(ctx, target, side, CLOSE, max_speed=0.5)
+        if self.phase == "retreat":
+            if self.t_phase > 6:
+                self._set("done")
+                return None
+            return move(ctx, ctx.eef + np.array([0, 0, 0.1]) - d * 0.03, side, CLOSE)
+        return None
+
+
+def clear_drawer_sweep(p, joint: str, obj: str) -> Nudge | None:
+    """A ``Nudge`` that moves ``obj`` out from under the path of a drawer about to open above it, or None."""
+    art = p["articulations"][joint]
+    o = p["objects"][obj]
+    u = flat(art["open_dir"])
+    lo, hi = art["box"]
+    travel = abs(max(art["open_ranges"] or [0.15], key=abs))
+    sweep_lo = np.minimum(lo[:2], lo[:2] + u[:2] * travel)
+    sweep_hi = np.maximum(hi[:2], hi[:2] + u[:2] * travel)
+    olo, ohi = o["aabb"]
+    c = (olo + ohi) / 2
+    if ohi[2] > lo[2] or np.any(ohi[:2] < sweep_lo - 0.035) or np.any(olo[:2] > sweep_hi + 0.035):
+        return None  # above the drawer's underside is the drawer's problem; clear already
+    across = np.array([-u[1], u[0]])
+    # slide it out sideways (across the slide direction) to the nearer side, clear of the drawer's edge
+    lo_s, hi_s = min(sweep_lo @ np.abs(across), sweep_hi @ np.abs(across)), max(sweep_lo @ np.abs(across), sweep_hi @ np.abs(across))
+    s = c[:2] @ np.abs(across)
+    margin = max(0.045, 0.5 * float(np.abs(across) @ (ohi[:2] - olo[:2])) + 0.012)  # room to lift it out too
+    target_s = lo_s - margin if s - lo_s < hi_s - s else hi_s + margin
+    if abs(target_s - s) > 0.10:
+        return None
+    goal = c[:2] + np.abs(across) * (target_s - s)
+    return Nudge(obj, goal)
