@@ -60,15 +60,16 @@ def test_expert_goal_family(suite, env, split, task, k, skills):
 
 
 def test_plan_orders_open_before_placing_and_closing_last(suite, env):
-    """In(bowl, drawer) with the drawer shut opens it first; Close comes after the placement."""
+    """In(bowl, drawer) with the drawer shut opens it first (after sliding the bowl out from under the drawer's
+    path); Close comes after the placement."""
     obs = env.reset(_episode(suite, "libero_goal", 3, 0))  # open the top drawer and put the bowl inside
     from vla_bench.suites.libero.expert import plan_for
 
     plan = plan_for(obs.privileged["goal"], obs.privileged)
-    assert [type(s).__name__ for s in plan] == ["PullHandle", "PickPlace"]
-    assert plan[0].goal_index is None and plan[0].joint == "wooden_cabinet_1_top_level"
+    assert [type(s).__name__ for s in plan] == ["Nudge", "PullHandle", "PickPlace"]
+    assert plan[1].goal_index is None and plan[1].joint == "wooden_cabinet_1_top_level"
     p = dict(obs.privileged, goal=[["close", "wooden_cabinet_1_top_region"], ["in", "akita_black_bowl_1",
                                                                               "wooden_cabinet_1_top_region"]])
-    assert [type(s).__name__ for s in plan_for(p["goal"], p)] == ["PullHandle", "PickPlace", "PushHandle"]
+    assert [type(s).__name__ for s in plan_for(p["goal"], p)][-3:] == ["PullHandle", "PickPlace", "PushHandle"]
     art = obs.privileged["articulations"]["wooden_cabinet_1_top_level"]
     assert not M.joint_state_holds(art, "open")  # (LIBERO counts a drawer closed only at qpos > 0)
