@@ -52,12 +52,13 @@ def _env_loop(address, authkey, seconds, index, out, go):
     out.put(calls)
 
 
-def served_calls_per_s(workers: int, seconds: float, max_batch: int) -> tuple[float, float]:
+def served_calls_per_s(workers: int, seconds: float, max_batch: int, max_wait_ms: float = 5) -> tuple[float, float]:
     from vla_bench.service import ServiceConfig, serve_forever
 
     ctx = mp.get_context("spawn")
     with tempfile.TemporaryDirectory() as tmp:
-        cfg = ServiceConfig(os.path.join(tmp, "p.sock"), os.urandom(16), max_batch=max_batch, max_wait_ms=5)
+        cfg = ServiceConfig(os.path.join(tmp, "p.sock"), os.urandom(16), max_batch=max_batch,
+                            max_wait_ms=max_wait_ms)
         parent, child = ctx.Pipe()
         svc = ctx.Process(target=serve_forever, args=("vla_bench.testing:SyntheticModel",
                                                       {"base_ms": 50, "per_item_ms": 2}, cfg, child), daemon=True)
@@ -168,15 +169,17 @@ def main() -> int:
     ap.add_argument("--seconds", type=float, default=20)
     ap.add_argument("--workers", type=int, default=8)
     ap.add_argument("--episodes", type=int, default=8)
+    ap.add_argument("--max-wait-ms", type=float, default=20.0)
     ap.add_argument("--skip-ray", action="store_true")
     ap.add_argument("--skip-udvla", action="store_true")
     args = ap.parse_args()
     print(f"machine: {platform.machine()}, {os.cpu_count()} cores, load average before: "
           f"{os.getloadavg()[0]:.2f}\n")
     rows = []
-    batched, _ = served_calls_per_s(args.workers, args.seconds, max_batch=args.workers)
-    single, _ = served_calls_per_s(args.workers, args.seconds, max_batch=1)
-    rows.append((f"policy calls/s, synthetic 50 ms + 2 ms/item, {args.workers} CALVIN state-only workers",
+    batched, _ = served_calls_per_s(args.workers, args.seconds, args.workers, args.max_wait_ms)
+    single, _ = served_calls_per_s(args.workers, args.seconds, 1, args.max_wait_ms)
+    rows.append((f"policy calls/s, synthetic 50 ms + 2 ms/item, {args.workers} CALVIN state-only workers, "
+                 f"max_wait {args.max_wait_ms:g} ms",
                  f"batched {batched:.1f} vs one at a time {single:.1f}", f"{batched / single:.2f}x (target >= 5x)"))
     d, v = added_latency_ms()
     rows.append(("p50 per request, zero-cost policy, 1 worker", f"served {v:.3f} ms vs direct {d:.3f} ms",
