@@ -16,6 +16,7 @@ SCRIPTS = [
     ("CALVIN env", ["bench_calvin.py"]),
     ("UD-VLA decoding", ["bench_decoding.py"]),
     ("remote policy round trip", ["bench_remote.py"]),
+    ("batched policy service and Ray backend", ["bench_service.py"]),
     ("LIBERO env", ["bench_libero.py"]),
     ("SimplerEnv env", ["bench_simpler.py"]),
 ]
