@@ -17,7 +17,7 @@ export VLA_BENCH_ASSETS ?= $(abspath ../shared/assets)
 endif
 
 .PRECIOUS: $(VENV)/.stamp-%
-.PHONY: eval test bench bench-decoding report install install-% system clean help
+.PHONY: eval test bench bench-decoding report install install-% system clean help train-demo train-demo-record train-demo-train train-demo-eval
 
 help:
 	@echo "make eval [SUITE=calvin|libero|simpler] [POLICY=...] [EPISODES=3] [WORKERS=1] [ARGS='...']"
@@ -73,6 +73,37 @@ REPORT_RUNS = $(or $(RUNS),$(patsubst %/manifest.json,%,$(wildcard results/*/man
 report: install-calvin
 	@if [ -z "$(strip $(REPORT_RUNS))" ]; then echo "no runs under results/: run make eval first"; exit 1; fi
 	$(VENV)/bin/vla-bench report $(REPORT_RUNS) --reference --format html --out results/report
+
+# CPU recipe of docs/training.md: record the CALVIN expert on articulated subtasks (a documented task filter),
+# train a small UD-VLA on it, evaluate it beside random and zero on the same episodes.
+TRAIN_DIR ?= results/udvla-demo
+TRAIN_TASKS ?= open_drawer close_drawer move_slider_left move_slider_right turn_on_lightbulb turn_off_lightbulb turn_on_led turn_off_led
+TRAIN_PER_TASK ?= 10
+TRAIN_EVAL_EPISODES ?= 32
+TRAIN_CONFIG ?= docs/train-demo.yaml
+TRAIN_STEPS_DECODE ?= 24
+TASK_ARGS = $(foreach t,$(TRAIN_TASKS),--task $(t))
+EVAL_COMMON = --suite calvin --split D_D $(TASK_ARGS) --episodes $(TRAIN_EVAL_EPISODES) --workers 2 \
+	--results-dir $(TRAIN_DIR)/eval --no-report
+
+train-demo-record: install-calvin assets-calvin
+	$(VENV)/bin/vla-bench record --suite calvin --split D_D --policy calvin-expert $(TASK_ARGS) \
+		$(foreach t,$(TRAIN_TASKS),--subtask $(t)) --episodes-per-task $(TRAIN_PER_TASK) --image-size 64 \
+		--workers 2 --out $(TRAIN_DIR)/data
+
+train-demo-train: install-all
+	$(VENV)/bin/vla-bench train udvla --data $(TRAIN_DIR)/data --out $(TRAIN_DIR)/ckpt --config $(TRAIN_CONFIG)
+
+train-demo-eval: install-all
+	OMP_NUM_THREADS=1 $(VENV)/bin/vla-bench eval $(EVAL_COMMON) --policy udvla --run-name udvla \
+		--policy-arg checkpoint=$(TRAIN_DIR)/ckpt --policy-arg steps=$(TRAIN_STEPS_DECODE)
+	$(VENV)/bin/vla-bench eval $(EVAL_COMMON) --policy random --run-name random
+	$(VENV)/bin/vla-bench eval $(EVAL_COMMON) --policy zero --run-name zero
+	OMP_NUM_THREADS=1 $(PY) -m vla_bench.adapters.udvla.train_report --data $(TRAIN_DIR)/data \
+		--checkpoint $(TRAIN_DIR)/ckpt --runs $(TRAIN_DIR)/eval/udvla $(TRAIN_DIR)/eval/random $(TRAIN_DIR)/eval/zero \
+		--png $(TRAIN_DIR)/future.png --out $(TRAIN_DIR)/report.json
+
+train-demo: train-demo-record train-demo-train train-demo-eval
 
 clean:
 	rm -rf $(VENV) *.egg-info .pytest_cache

@@ -32,7 +32,13 @@ from typing import Any
 
 import numpy as np
 
-from vla_bench.types import EpisodeResult, EpisodeSpec, Observation, StepResult, VlaBenchError
+from vla_bench.types import (
+    EpisodeResult,
+    EpisodeSpec,
+    Observation,
+    StepResult,
+    VlaBenchError,
+)
 
 CODEBASE_VERSION = "v3.0"
 DATA_PATH = "data/chunk-{chunk_index:03d}/file-{file_index:03d}.parquet"
@@ -258,7 +264,7 @@ def build_dataset(root: Path, fps: float, robot_type: str = "", staged_dir: Path
     shutil.rmtree(build, ignore_errors=True)
     (build / "meta" / "episodes" / "chunk-000").mkdir(parents=True)
     (build / "data" / "chunk-000").mkdir(parents=True)
-    f32 = lambda d: pa.list_(pa.float32(), d)  # noqa: E731  (HF datasets Sequence(length=d) = fixed_size_list)
+    f32 = lambda d: pa.list_(pa.float32(), d)  # HF datasets Sequence(length=d) = fixed_size_list
     table = pa.table({
         "observation.state": pa.array([r.tolist() for r in rows["observation.state"]], type=f32(state_dim)),
         "action": pa.array([r.tolist() for r in rows["action"]], type=f32(action_dim)),

@@ -68,9 +68,10 @@ class TrainConfig:
     checkpoint_every: int = 250
     threads: int = 0                # torch threads (0: leave as is)
     max_frames: int = 0             # use at most this many frames (0: all)
+    holdout_episodes: int = 0       # the last N episodes are not trained on (train_report measures on them)
 
     @classmethod
-    def from_yaml(cls, path: str | None, overrides: dict[str, Any] | None = None) -> "TrainConfig":
+    def from_yaml(cls, path: str | None, overrides: dict[str, Any] | None = None) -> TrainConfig:
         import yaml
 
         data = {}
@@ -233,7 +234,6 @@ def encode_all(vq, cfg: TrainConfig, images: dict[str, np.ndarray]) -> list[np.n
 def prepare(cfg: TrainConfig, data: str, out: Path, log=print) -> dict[str, Any]:
     """Stages 1-2 (cached in OUT/prep): normaliser, FAST tokenizer, VQ, codes, FAST tokens, layout."""
     from safetensors.torch import load_file, save_file
-
     from vla_bench.adapters.udvla.fast import FastTokenizer
     from vla_bench.adapters.udvla.layout import ByteTextTokenizer, TokenLayout
     from vla_bench.adapters.udvla.normalize import ActionNormalizer
@@ -270,7 +270,7 @@ def prepare(cfg: TrainConfig, data: str, out: Path, log=print) -> dict[str, Any]
         fast.save(prep / "fast")
         save_file({k: v.contiguous() for k, v in vq.state_dict().items()}, str(prep / "vq.safetensors"))
         np.savez(prep / "codes.npz", **{f"codes{i}": c for i, c in enumerate(codes)})
-        used = [int(len(np.unique(c))) for c in codes]
+        used = [len(np.unique(c)) for c in codes]
         meta = {"frames": len(fr.episode), "vq_loss": vq_losses[-1], "codes_used": used, "seconds": time.time() - t0}
         done.write_text(json.dumps(meta))
         log(f"prep: normaliser + FAST ({fast.vocab_size}) + VQ in {meta['seconds']:.0f}s, codes used {used}")
@@ -283,7 +283,14 @@ def prepare(cfg: TrainConfig, data: str, out: Path, log=print) -> dict[str, Any]
     text = ByteTextTokenizer()
     instr = {s: text.encode(s, max_len=cfg.text_len) for s in set(fr.instruction)}
     future = np.minimum(np.arange(len(seg_end)) + cfg.future_offset, seg_end - 1)
-    return {"frames": fr, "seg_end": seg_end, "future": future, "normalizer": norm, "fast": fast, "vq": vq,
+    n_train = len(seg_end)
+    if cfg.holdout_episodes:
+        eps = np.unique(fr.episode)
+        if cfg.holdout_episodes >= len(eps):
+            raise VlaBenchError(f"holdout_episodes={cfg.holdout_episodes} leaves no episode to train on ({len(eps)})")
+        n_train = int(np.searchsorted(fr.episode, eps[-cfg.holdout_episodes]))
+    return {"n_train": n_train, "frames": fr, "seg_end": seg_end, "future": future, "normalizer": norm,
+            "fast": fast, "vq": vq,
             "codes": codes, "tokens": tokens, "layout": layout, "text": [instr[s] for s in fr.instruction],
             "max_tokens": max_tok}
 
@@ -390,7 +397,7 @@ def train(cfg: TrainConfig, data: str, out, progress: bool = True, log=print) ->
         gen.set_state(st["generator"])
         rng.bit_generator.state = st["rng"]
         log(f"train: resuming at step {step}")
-    n = len(p["tokens"])
+    n = p["n_train"]
     seq_len = len(make_samples(p, [0])[0].ids)
     log(f"train: {n} frames, {sum(q.numel() for q in lm.parameters()) / 1e6:.2f}M parameters, sequence ~{seq_len} "
         f"tokens (gen window {lay.gen_len}), FAST tokens per chunk <= {p['max_tokens']}")
