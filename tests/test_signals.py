@@ -49,3 +49,14 @@ def test_a_killed_driver_takes_its_workers_along(tmp_path):
     time.sleep(2)
     alive = [w for w in workers if os.path.exists(f"/proc/{w}") and open(f"/proc/{w}/stat").read().split()[2] != "Z"]
     assert not alive, f"workers {alive} outlived a kill -9 of their driver"
+
+
+def test_simulator_banners_do_not_reach_the_progress_bar(tmp_path):
+    """PyBullet prints its build time and argv[0] to stderr from C in every worker, under tqdm's bar."""
+    env = {**os.environ, "VLA_BENCH_ASSETS": os.environ.get("VLA_BENCH_ASSETS", "")}
+    out = subprocess.run([sys.executable, "-m", "vla_bench.cli", "eval", "--suite", "calvin", "--policy", "zero",
+                          "--episodes", "2", "--workers", "2", "--results-dir", str(tmp_path), "--no-report"],
+                         capture_output=True, text=True, timeout=300, env=env)
+    assert out.returncode == 0, out.stderr[-2000:]
+    assert "pybullet build time" not in out.stderr and "argv[0]" not in out.stderr
+    assert "calvin" in out.stderr  # the bar itself is there

@@ -17,7 +17,7 @@ from collections import deque
 from dataclasses import dataclass, replace
 from typing import Any, Callable, Protocol
 
-from vla_bench.episode import Job, Worker, die_with_parent, quiet_stdout, retryable
+from vla_bench.episode import Job, Worker, die_with_parent, quiet_fds, quiet_stdout, retryable
 from vla_bench.types import EpisodeResult, EpisodeSpec, VlaBenchError
 
 # --------------------------------------------------------------------------------------------- backends
@@ -70,7 +70,8 @@ def _worker_main(job: Job, conn, index: int = 0) -> None:
             from vla_bench.service import ServedPolicy
 
             policy = ServedPolicy(job.service_addresses[index % len(job.service_addresses)], job.service_authkey)
-        worker = Worker(job, index, policy)
+        with quiet_fds():
+            worker = Worker(job, index, policy)
     except BaseException as exc:
         msg = str(exc) if isinstance(exc, VlaBenchError) else f"{type(exc).__name__}: {exc}\n{traceback.format_exc()}"
         conn.send(("init_error", msg))

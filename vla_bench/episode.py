@@ -5,6 +5,7 @@ run. ``run_episode`` never raises for policy or simulator errors: they become ``
 """
 from __future__ import annotations
 
+import contextlib
 import os
 import signal
 import sys
@@ -194,8 +195,7 @@ def die_with_parent() -> None:
 
 
 def quiet_stdout() -> None:
-    """Simulators print banners straight to file descriptor 1 (PyBullet's build time, argv[0]=...), which
-    would overwrite the driver's progress bar: a worker's fd 1 goes to /dev/null; its warnings use stderr."""
+    """A worker's fd 1 goes to /dev/null: simulators print to it from C, under the driver's progress bar."""
     try:
         sys.stdout.flush()
         devnull = os.open(os.devnull, os.O_WRONLY)
@@ -203,6 +203,30 @@ def quiet_stdout() -> None:
         os.close(devnull)
     except OSError:
         pass
+
+
+@contextlib.contextmanager
+def quiet_fds():
+    """Silence fds 1 and 2 while a worker builds its simulator: PyBullet writes its banner ("pybullet build
+    time", "argv[0]=") to stderr from C, which tqdm's bar shares. Errors raised meanwhile still reach the
+    driver (they are sent, not printed); warnings after start-up go to stderr as usual."""
+    saved = []
+    try:
+        sys.stdout.flush()
+        sys.stderr.flush()
+        devnull = os.open(os.devnull, os.O_WRONLY)
+        for fd in (1, 2):
+            saved.append((fd, os.dup(fd)))
+            os.dup2(devnull, fd)
+        os.close(devnull)
+    except OSError:
+        pass
+    try:
+        yield
+    finally:
+        for fd, copy in saved:
+            os.dup2(copy, fd)
+            os.close(copy)
 
 
 class Worker:

@@ -18,7 +18,7 @@ import numpy as np
 import ray
 from ray.exceptions import ActorDiedError, ActorUnavailableError, RayActorError, RayTaskError
 
-from vla_bench.episode import Job, Worker, quiet_stdout, retryable
+from vla_bench.episode import Job, Worker, quiet_fds, quiet_stdout, retryable
 from vla_bench.policy import Session, SessionPolicy, as_policy
 from vla_bench.types import EpisodeResult, EpisodeSpec, Observation, VlaBenchError
 
@@ -112,7 +112,8 @@ class EnvActor:
     def __init__(self, job: Job, index: int, service=None, service_info=None):
         quiet_stdout()
         policy = RayServedPolicy(service, service_info) if service is not None else None
-        self.worker = Worker(job, index, policy=policy)
+        with quiet_fds():
+            self.worker = Worker(job, index, policy=policy)
 
     def ready(self) -> dict[str, Any]:
         return self.worker.policy_config()
