@@ -59,6 +59,8 @@ def test_wilson_matches_textbook_values():
     lo, hi = wilson(0, 10)
     assert lo == 0.0 and abs(hi - 0.2775) < 1e-4
     assert wilson(0, 0) == (0.0, 1.0)
+    for n in (3, 7, 24, 100):  # exact ends: a rate of 0 % or 100 % has an interval touching it
+        assert wilson(0, n)[0] == 0.0 and wilson(n, n)[1] == 1.0
     assert Rate(3, 4).value == 0.75
 
 

@@ -209,7 +209,8 @@ def _grouped_bars(ax, groups: list[str], series: list[tuple[str, list[dict | Non
         vals = [c["value"] * scale if c and c.get("value") is not None else np.nan for c in cells]
         lo = [c["value"] - c["lo"] if c and c.get("lo") is not None else 0 for c in cells]
         hi = [c["hi"] - c["value"] if c and c.get("hi") is not None else 0 for c in cells]
-        err = None if published else np.array([lo, hi]) * scale
+        # max(0, .): a Wilson bound equals the rate up to float rounding at 0 % and 100 %
+        err = None if published else np.clip(np.array([lo, hi]) * scale, 0, None)
         if published:
             color, hatch, paper_i = PAPER[paper_i % len(PAPER)], "//", paper_i + 1
         else:
