@@ -150,6 +150,25 @@ def _hand_hits_open_drawer(p, point: np.ndarray, axis: np.ndarray) -> bool:
     return False
 
 
+def hand_clear_height(p, start: np.ndarray, goal: np.ndarray, axis: np.ndarray, exclude: str | None = None) -> float:
+    """Lowest eef height at which the hand (21 x 7 cm, its underside 2.2 cm above the eef) passes over every
+    fixture under its footprint along the straight path from ``start`` to ``goal`` (xy)."""
+    a = flat(axis)
+    b = np.array([-a[1], a[0], 0.0])
+    offsets = [s * 0.105 * a[:2] + t * 0.035 * b[:2] for s in np.linspace(-1, 1, 7) for t in (-1, 0, 1)]
+    z = -np.inf
+    for name, f in p["objects"].items():
+        if not f["is_fixture"] or name == exclude:
+            continue
+        lo, hi = f["aabb"]
+        for t in np.linspace(0.0, 1.0, 9):
+            q0 = start[:2] + t * (goal[:2] - start[:2])
+            if any(np.all(q0 + o > lo[:2]) and np.all(q0 + o < hi[:2]) for o in offsets):
+                z = max(z, float(hi[2]) - 0.022 + 0.015)
+                break
+    return z
+
+
 def travel_height(p, start: np.ndarray, goal: np.ndarray) -> float:
     """Height to keep while moving between two points: above any open drawer the straight path passes."""
     z = -np.inf
@@ -193,7 +212,8 @@ class PickPlace(Skill):
         current = rot[:, 1]
         centre = (lo + hi) / 2
         height = hi[2] - lo[2]
-        if min(extent[0], extent[1]) > MAX_OPENING:  # wide and round (bowls): pinch the rim
+        if min(extent[0], extent[1]) > MAX_OPENING and extent[2] < 0.8 * min(extent[0], extent[1]):
+            # wide, low and round (bowls): pinch the rim; a tall one (a moka pot) is taken across its body
             # retries try the wall a quarter turn round, then the opposite sides (walls of a drawer, ...)
             inside = any(_within(lo, centre, f) for f in p["objects"].values())
             # in a drawer: its front and the cabinet block one axis
@@ -226,11 +246,27 @@ class PickPlace(Skill):
             axis = body[:, short]
             point = centre.copy()
             point[2] = max(lo[2] + 0.5 * height, hi[2] - 0.03) if height > 0.05 else lo[2] + 0.6 * height
+            width = float(extent[short])
+            if width < 0.05 and self._crowded(p, centre, axis, float(point[2])):
+                self.grasp["preclose"] = PRECLOSE_STEPS - 1  # open fingertips would hit a neighbour: narrow them
         axis = np.array([axis[0], axis[1], 0.0])
         axis /= np.linalg.norm(axis) + 1e-9
         if axis @ current < 0:  # the two fingers are symmetric: turn the shorter way
             axis = -axis
         return point, axis
+
+    def _crowded(self, p, centre, axis, z) -> bool:
+        """Does something else stand where a fully open fingertip would come down, beside the object?"""
+        a = flat(axis)
+        for name, o in p["objects"].items():
+            lo, hi = o["aabb"]
+            if name == self.obj or hi[2] < z or _within(p["objects"][self.obj]["aabb"][0], centre, o):
+                continue
+            for s in (1.0, -1.0):
+                tip = centre[:2] + s * FINGER_REACH * a[:2]
+                if np.all(tip > lo[:2] - 0.012) and np.all(tip < hi[:2] + 0.012):
+                    return True
+        return False
 
     def _clear_side(self, p, centre, axis, radius) -> float:
         """The side (+1/-1 along the finger axis) whose outer fingertip is farther from everything else."""
@@ -262,6 +298,13 @@ class PickPlace(Skill):
             return pos, float(parent["aabb"][1][2])  # drop in from above the rim
         top = float(pos[2] + site["size"][2])
         return pos, top
+
+    def _dest_fixture(self, p) -> str | None:
+        """The fixture the object goes onto or into (its height is in ``clear`` already)."""
+        if self.dest in p["objects"]:
+            return self.dest
+        site = p["sites"].get(self.dest)
+        return site.get("parent") if site else None
 
     @staticmethod
     def _above(g: dict, eef: np.ndarray | None = None) -> np.ndarray:
@@ -307,7 +350,8 @@ class PickPlace(Skill):
         dest, clear = self._destination(p)
         if "lift_z" not in g:
             hand_to_bottom = eef[2] - float(o["aabb"][0][2])
-            g["lift_z"] = max(clear + 0.06 + hand_to_bottom, g["point"][2] + 0.10)
+            g["lift_z"] = max(clear + 0.06 + hand_to_bottom, g["point"][2] + 0.10,
+                              hand_clear_height(p, eef, dest, g["axis"], exclude=self._dest_fixture(p)))
         lift_z = g["lift_z"]
         if self.phase in ("lift", "carry", "lower") and not self._holding(p, eef, ctx.finger_gap):
             return self._retry(ctx)
