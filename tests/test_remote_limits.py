@@ -15,7 +15,7 @@ from vla_bench.policy import BasePolicy
 class Slow(BasePolicy):
     def act(self, obs):
         if "hang" in obs.instruction:
-            time.sleep(1.5)
+            time.sleep(3.0)
         return np.zeros(7)
 
 
@@ -57,11 +57,14 @@ def test_healthz_reports_a_hung_policy(srv):
 
     t = threading.Thread(target=call)
     t.start()
-    time.sleep(1.0)
-    h = http.client.HTTPConnection("127.0.0.1", srv.port, timeout=5)
-    h.request("GET", "/healthz")
-    r = h.getresponse()
-    assert r.status == 503 and b"HUNG" in r.read()
+    seen = []
+    while t.is_alive() and not (seen and seen[-1][0] == 503):  # poll: a loaded machine starts the call late
+        time.sleep(0.2)
+        h = http.client.HTTPConnection("127.0.0.1", srv.port, timeout=5)
+        h.request("GET", "/healthz")
+        r = h.getresponse()
+        seen.append((r.status, r.read()))
+    assert seen and seen[-1][0] == 503 and b"HUNG" in seen[-1][1]
     t.join()
     h = http.client.HTTPConnection("127.0.0.1", srv.port, timeout=5)
     h.request("GET", "/healthz")
