@@ -131,6 +131,7 @@ def test_each_family_builds_and_rolls_out(suite, split):
         assert res.error is None and res.steps == 5 and not res.success
         assert policy.seen == [spec.instructions[0]] * 5  # what the policy was told
         goal = env._privileged()["goal"]
+        bddl_line = env._env.language_instruction  # LIBERO's ControlEnv: what LIBERO-PRO's runner prompts with
         obj_state = env._env.env.sim.data.qpos.copy()
         env.reset(base_spec)
         base_goal = env._privileged()["goal"]
@@ -140,9 +141,11 @@ def test_each_family_builds_and_rolls_out(suite, split):
     if split.endswith("_lan"):
         assert spec.instructions[0] != base_spec.instructions[0]  # the paraphrase reached the policy
         assert goal == base_goal  # ... and success is the base task's predicate
-    elif split.endswith("_task"):
+    if split.endswith(("_lan", "_task")):
+        assert spec.instructions[0] == bddl_line
+    if split.endswith("_task"):
         assert goal != base_goal
-    else:
+    if split.endswith(("_object", "_swap")):
         assert spec.instructions == base_spec.instructions
 
 
