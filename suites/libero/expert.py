@@ -63,6 +63,21 @@ def plan_for(goal: list[list[str]], p: dict, preclose: bool = False) -> list[M.S
             middle.append(M.PickPlace(i, obj, dest, kind, preclose=preclose))
         else:
             return None
+    # several objects onto one small region (two moka pots on a burner): side by side, not on top of each other
+    shared: dict[str, list[M.PickPlace]] = {}
+    for s in middle:
+        if isinstance(s, M.PickPlace) and s.dest in p["sites"]:
+            shared.setdefault(s.dest, []).append(s)
+    for dest, group in shared.items():
+        half = p["sites"][dest]["size"]
+        if len(group) > 1 and max(half[0], half[1]) < 0.1:
+            ext = np.max([p["objects"][s.obj]["aabb"][1] - p["objects"][s.obj]["aabb"][0] for s in group], axis=0)
+            k = int(np.argmin(ext[:2]))  # side by side along the objects' narrow direction
+            step = min(float(ext[k]) + 0.012, 1.2 * float(half[k]))
+            for j, s in enumerate(group):
+                off = [0.0, 0.0]
+                off[k] = (j - (len(group) - 1) / 2) * step
+                s.offset = np.array([off[0], off[1], 0.0])
     return first + middle + last
 
 
@@ -97,7 +112,8 @@ class LiberoExpertPolicy(BasePolicy):
         if self.current >= len(self.skills):
             return "hold"
         s = self.skills[self.current]
-        return f"{s.name}{self.current}:{s.phase}"
+        sub = getattr(s, "sub", None)
+        return f"{s.name}{self.current}:{sub.name}:{sub.phase}" if sub is not None else f"{s.name}{self.current}:{s.phase}"
 
     def act(self, obs: Observation) -> np.ndarray:
         p = obs.privileged

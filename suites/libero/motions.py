@@ -190,16 +190,56 @@ class PickPlace(Skill):
 
     name = "pick"
 
-    def __init__(self, goal_index, obj: str, dest: str, relation: str, preclose: bool = False):
+    def __init__(self, goal_index, obj: str, dest: str, relation: str, preclose: bool = False,
+                 offset: tuple[float, float] = (0.0, 0.0)):
         super().__init__(goal_index)
         self.obj, self.dest, self.relation, self.preclose = obj, dest, relation, preclose
+        self.offset = np.array([offset[0], offset[1], 0.0])  # where in the destination (several objects share it)
         self.grasp: dict[str, Any] = {}
 
     def _step(self, ctx):
         if self.phase == "start":
             self.grasp = {}
+            if not getattr(self, "made_room", False):
+                self.made_room = True
+                self.sub = self._make_room(ctx.p, ctx.rot)
+            self._set("align")
+        if getattr(self, "sub", None) is not None:
+            action = self.sub.step(ctx)
+            if action is not None:
+                return action
+            self.sub = None
             self._set("align")
         return self._pick_step(ctx.p, ctx.eef, ctx.rot, ctx)
+
+    def _make_room(self, p, rot) -> "Nudge | None":
+        """If the hand, coming down for a grasp across a box, would land on a taller neighbour (a basket's
+        rim), first slide the object away from it along the finger axis (a ``Nudge``)."""
+        o = p["objects"][self.obj]
+        ext = o["local_aabb"][1] - o["local_aabb"][0]
+        if min(ext[0], ext[1]) > MAX_OPENING:
+            return None
+        point, axis = self._grasp_pose(p, rot)
+        self.grasp = {}
+        a = flat(axis)
+        b = np.array([-a[1], a[0], 0.0])
+        need = 0.0
+        for name, other in p["objects"].items():
+            lo, hi = other["aabb"]
+            if name == self.obj or other["is_fixture"] or hi[2] < point[2] + 0.022:
+                continue
+            corners = np.array([[x, y] for x in (lo[0], hi[0]) for y in (lo[1], hi[1])]) - point[:2]
+            along, across = corners @ a[:2], corners @ b[:2]
+            if across.max() < -0.035 or across.min() > 0.035 or along.max() < -0.105 or along.min() > 0.105:
+                continue
+            if along.min() > 0:  # on the + side of the hand: move the object towards -a
+                need = min(need, along.min() - 0.115) if need <= 0 else need
+            elif along.max() < 0:
+                need = max(need, along.max() + 0.115) if need >= 0 else need
+        if need == 0.0 or abs(need) > 0.08:
+            return None
+        c = (o["aabb"][0] + o["aabb"][1]) / 2
+        return Nudge(self.obj, c[:2] + a[:2] * need)
 
     # geometry
     def _grasp_pose(self, p, rot: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -348,6 +388,7 @@ class PickPlace(Skill):
                 self._set("lift")
             return move(ctx, g["point"], g["axis"], CLOSE)
         dest, clear = self._destination(p)
+        dest = dest + self.offset
         if "lift_z" not in g:
             hand_to_bottom = eef[2] - float(o["aabb"][0][2])
             g["lift_z"] = max(clear + 0.06 + hand_to_bottom, g["point"][2] + 0.10,
