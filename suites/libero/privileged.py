@@ -140,6 +140,7 @@ def privileged_state(env) -> dict[str, Any]:
         "articulations": articulations,
         "obj_of_interest": list(env.obj_of_interest),
         "eef_pos": np.array(sim.data.site_xpos[robot.eef_site_id]),
+        "robot_base": np.array(sim.data.body_xpos[model.body_name2id(robot.robot_model.root_body)]),
         "finger_axis": axis / (np.linalg.norm(axis) + 1e-9),
         "finger_gap": float(np.linalg.norm(left - right)),
         "success": bool(env._check_success()),
