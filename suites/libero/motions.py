@@ -54,6 +54,11 @@ def move(ctx, target, axis, grip, max_speed: float = 1.0, pointing=DOWN, gain: f
     return np.concatenate([dpos, drot, [grip]])
 
 
+def same_way(axis: np.ndarray, rot: np.ndarray) -> np.ndarray:
+    """The finger axis is symmetric: of +-axis, the one nearer the hand's current one (the shorter turn)."""
+    return -axis if axis @ rot[:, 1] < 0 else axis
+
+
 def yaw_error(rot: np.ndarray, axis: np.ndarray) -> float:
     return abs(float(np.arctan2(np.cross(rot[:, 1], axis)[2], rot[:, 1] @ axis)))
 
@@ -542,7 +547,7 @@ class PushHandle(Skill):
         lo, hi = a["handle"]
         c = (lo + hi) / 2
         outer = max(lo @ u, hi @ u)  # the bar's front face along the opening direction
-        along = np.array([-u[1], u[0], 0.0])  # finger axis across the push: the closed fingers make a paddle
+        along = same_way(np.array([-u[1], u[0], 0.0]), ctx.rot)  # finger axis across the push: a paddle
         front = c + u * (outer - c @ u + 0.03)
         front[2] = c[2]
         tilt = DOWN - u * TILT  # fingers lean into the push: the wrist and forearm stay back and high
@@ -664,7 +669,7 @@ class PushObject(Skill):
 
     def _step(self, ctx):
         c, goal, d, half, z, top = self._geometry(ctx.p)
-        side = np.array([-d[1], d[0], 0.0])
+        side = same_way(np.array([-d[1], d[0], 0.0]), ctx.rot)
         inside = c + d * max(half - 0.04, 0.0)
         inside[2] = z
         if self.phase == "start":
@@ -731,7 +736,7 @@ class Nudge(PushObject):
 
     def _step(self, ctx):
         c, goal, d, half, z, top = self._geometry(ctx.p)
-        side = np.array([-d[1], d[0], 0.0])
+        side = same_way(np.array([-d[1], d[0], 0.0]), ctx.rot)
         behind = c - d * (half + 0.02)
         behind[2] = z
         if self.phase == "start":
