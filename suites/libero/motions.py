@@ -257,8 +257,8 @@ class PickPlace(Skill):
         current = rot[:, 1]
         centre = (lo + hi) / 2
         height = hi[2] - lo[2]
-        if min(extent[0], extent[1]) > MAX_OPENING and extent[2] < 0.8 * min(extent[0], extent[1]):
-            # wide, low and round (bowls): pinch the rim; a tall one (a moka pot) is taken across its body
+        if min(extent[0], extent[1]) > MAX_OPENING and extent[2] < 1.4 * min(extent[0], extent[1]):
+            # wide and round (bowls, mugs): pinch the rim; a tall one (a moka pot) is taken across its body
             # retries try the wall a quarter turn round, then the opposite sides (walls of a drawer, ...)
             inside = any(_within(lo, centre, f) for f in p["objects"].values())
             # in a drawer: its front and the cabinet block one axis
