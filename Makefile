@@ -78,12 +78,13 @@ report: install-calvin
 # train a small UD-VLA on it, evaluate it beside random and zero on the same episodes.
 TRAIN_DIR ?= results/udvla-demo
 TRAIN_TASKS ?= open_drawer close_drawer move_slider_left move_slider_right turn_on_lightbulb turn_off_lightbulb turn_on_led turn_off_led
-TRAIN_PER_TASK ?= 10
-TRAIN_EVAL_EPISODES ?= 32
+TRAIN_PER_TASK ?= 6
+# the first 8 sequences per task: 6 were recorded, 2 are unseen (train_report gives both subsets)
+TRAIN_EVAL_SEL ?= $(TASK_ARGS) --episodes-per-task 8
 TRAIN_CONFIG ?= docs/train-demo.yaml
 TRAIN_STEPS_DECODE ?= 24
 TASK_ARGS = $(foreach t,$(TRAIN_TASKS),--task $(t))
-EVAL_COMMON = --suite calvin --split D_D $(TASK_ARGS) --episodes $(TRAIN_EVAL_EPISODES) --workers 2 \
+EVAL_COMMON = --suite calvin --split D_D $(TRAIN_EVAL_SEL) --workers 2 \
 	--results-dir $(TRAIN_DIR)/eval --no-report
 
 train-demo-record: install-calvin assets-calvin

@@ -82,7 +82,7 @@ def evaluate_bundle(data: str, checkpoint: str, samples: int = 24, steps: int = 
         act_err.append(float(np.abs(_n(norm, a) - _n(norm, real))[:, :-1].mean()))
         act_err_mean.append(float(np.abs(_n(norm, mean_chunk) - _n(norm, real))[:, :-1].mean()))
         grip_acc.append(float((np.sign(a[:, -1]) == np.sign(real[:, -1])).mean()))
-        if n < 6:
+        if n < 4:
             rows.append((cur, pred, real_f))
     out["future_mse"] = {k: float(np.mean(v)) for k, v in err.items()}
     out["future_code_accuracy"] = {"pred": float(np.mean(tok_acc)), "copy_current": float(np.mean(tok_acc_copy))}
@@ -91,6 +91,8 @@ def evaluate_bundle(data: str, checkpoint: str, samples: int = 24, steps: int = 
     if png and rows:
         _save_png(rows, Path(png))
         out["png"] = png
+    if not speed_calls:
+        return out
     # decoding speed
     speed = {}
     obs = [_obs(fr, int(i), cfg.cameras) for i in idx[:speed_calls]]
@@ -143,24 +145,16 @@ def _n(norm, a):
 
 
 def _save_png(rows, path: Path) -> None:
-    import matplotlib
+    """Rows of [current | predicted +k | real +k] at the model's resolution, 2 px gaps: a small file."""
+    from PIL import Image
 
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    fig, axes = plt.subplots(len(rows), 3, figsize=(4.5, 1.5 * len(rows)), dpi=80)
-    axes = np.atleast_2d(axes)
+    h, w = rows[0][0].shape[:2]
+    canvas = np.full((len(rows) * (h + 2), 3 * (w + 2), 3), 255, np.uint8)
     for r, imgs in enumerate(rows):
-        for c, (img, title) in enumerate(zip(imgs, ("current", "predicted +k", "real +k"))):
-            axes[r, c].imshow(np.clip(img, 0, 1))
-            axes[r, c].set_xticks([])
-            axes[r, c].set_yticks([])
-            if r == 0:
-                axes[r, c].set_title(title, fontsize=8)
-    fig.tight_layout()
+        for c, img in enumerate(imgs):
+            canvas[r * (h + 2):r * (h + 2) + h, c * (w + 2):c * (w + 2) + w] = (np.clip(img, 0, 1) * 255).round()
     path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path)
-    plt.close(fig)
+    Image.fromarray(canvas).save(path, optimize=True)
 
 
 def main(argv=None) -> int:

@@ -365,7 +365,7 @@ def train(cfg: TrainConfig, data: str, out, progress: bool = True, log=print) ->
     if cfg.threads:
         torch.set_num_threads(cfg.threads)
     cfg_path = out / "train_config.json"
-    if cfg_path.exists():
+    if cfg_path.exists() and (out / "train_state.pt").exists():  # before the first checkpoint: start afresh
         old = json.loads(cfg_path.read_text())
         if old != cfg.model_dict():
             diff = sorted(k for k in set(old) | set(cfg.model_dict()) if old.get(k) != cfg.model_dict().get(k))
