@@ -1,6 +1,12 @@
 """Success of the scripted LIBERO expert per task (physics only, no rendering); markdown table.
 
-    python benchmarks/libero_expert.py --split libero_spatial --inits 10 [--tasks 0 3]
+    python benchmarks/libero_expert.py --split libero_goal --inits 3 [--tasks 0 3] [--trace]
+
+Any split (libero_spatial, libero_object, libero_goal, libero_10, libero_90). ``--trace`` prints, per
+episode, the skill phases the expert went through with the step each began (``pull1:approach`` = skill 1 of
+the plan, a PullHandle, in its approach phase), to see where a failed episode lost its time. The figures in
+BENCHMARKS.md come from ``vla-bench eval ... --policy libero-expert --episodes-per-task N --workers 2``
+(same episodes, same physics; the harness adds crash isolation and the report).
 """
 from __future__ import annotations
 
