@@ -182,3 +182,33 @@ def main(argv=None) -> int:
 
 if __name__ == "__main__":
     raise SystemExit(main())
+
+
+class MidpointPolicy:
+    """Baseline: the action a failed FAST decode turns into (normalised zeros, unnormalised with the bundle's
+    q01/q99; gripper closed, as the policy's binarisation makes it), every step. Needs no camera."""
+
+    name = "udvla-midpoint"
+    cameras = ()
+    image_size = None
+    privileged = False
+
+    def __init__(self, checkpoint: str):
+        from vla_bench.adapters.udvla.normalize import ActionNormalizer
+
+        meta = json.loads((Path(checkpoint) / "udvla.json").read_text())
+        norm = ActionNormalizer.from_dict(meta["normalizer"])
+        self.action = norm.unnormalize(np.zeros(norm.dim))
+        self.action[-1] = -1.0
+
+    def reset(self, episode, action_spec) -> None:
+        self.action_spec = action_spec
+
+    def act(self, obs):
+        return self.action.copy()
+
+    def config(self) -> dict:
+        return {"action": self.action.tolist()}
+
+    def close(self) -> None:
+        pass
