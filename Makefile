@@ -100,8 +100,10 @@ train-demo-eval: install-all
 		--policy-arg checkpoint=$(TRAIN_DIR)/ckpt --policy-arg steps=$(TRAIN_STEPS_DECODE)
 	$(VENV)/bin/vla-bench eval $(EVAL_COMMON) --policy random --run-name random
 	$(VENV)/bin/vla-bench eval $(EVAL_COMMON) --policy zero --run-name zero
+	$(VENV)/bin/vla-bench eval $(EVAL_COMMON) --policy vla_bench.adapters.udvla.train_report:MidpointPolicy \
+		--policy-arg checkpoint=$(TRAIN_DIR)/ckpt --run-name midpoint
 	OMP_NUM_THREADS=1 $(PY) -m vla_bench.adapters.udvla.train_report --data $(TRAIN_DIR)/data \
-		--checkpoint $(TRAIN_DIR)/ckpt --runs $(TRAIN_DIR)/eval/udvla $(TRAIN_DIR)/eval/random $(TRAIN_DIR)/eval/zero \
+		--checkpoint $(TRAIN_DIR)/ckpt --runs $(TRAIN_DIR)/eval/udvla $(TRAIN_DIR)/eval/random $(TRAIN_DIR)/eval/zero $(TRAIN_DIR)/eval/midpoint \
 		--png $(TRAIN_DIR)/future.png --out $(TRAIN_DIR)/report.json
 
 train-demo: train-demo-record train-demo-train train-demo-eval

@@ -13,7 +13,7 @@ torch = pytest.importorskip("torch")
 
 pytestmark = [pytest.mark.udvla]
 
-from vla_bench.adapters.udvla.train_udvla import TrainConfig, lr_at, train  # noqa: E402
+from vla_bench.adapters.udvla.train_udvla import TrainConfig, lr_at, train
 
 
 def test_config_yaml_and_schedule(tmp_path):
@@ -58,3 +58,11 @@ def test_record_train_load_evaluate(tmp_path):
     assert len(rec) == 1 and rec[0]["error"] is None and rec[0]["steps"] > 0
     man = json.loads((run / "manifest.json").read_text())
     assert man["policy_built"]["class"] == "UDVLAPolicy"
+
+    from vla_bench.adapters.udvla.train_report import evaluate_bundle, heldout_table
+
+    rows = heldout_table(str(data), [str(run)])
+    assert [r["episodes"] for r in rows] == ["all", "unseen"] and rows[0]["n"] == 1
+    rep = evaluate_bundle(str(data), str(ck), samples=2, steps=2, speed_calls=1, png=str(tmp_path / "f.png"))
+    assert set(rep["decoding"]) == {"jd3p", "ar", "id", "jacobi"} and (tmp_path / "f.png").exists()
+    assert rep["future_mse"]["pred"] >= 0
