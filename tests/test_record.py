@@ -16,7 +16,7 @@ import pytest
 pa = pytest.importorskip("pyarrow")
 pq = pytest.importorskip("pyarrow.parquet")
 
-from vla_bench.record import RecordConfig, record  # noqa: E402
+from vla_bench.record import RecordConfig, record
 
 TOY = "vla_bench.testing:ToySuite"
 EXPERT = "vla_bench.testing:ToyExpert"
