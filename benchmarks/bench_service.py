@@ -2,7 +2,7 @@
 
 1. A synthetic model whose batched call costs a + b*B (50 ms + 2 ms/item, sleeping, no CPU) served to 8
    CALVIN state-only env workers for a fixed time: policy calls/s with batching vs one call at a time
-   (max_batch=1). Target >= 5x.
+   (max_batch=1), at --max-wait-ms (default 20, the eval default). Target >= 5x.
 2. Added latency of the service per request (p50) vs a direct in-process call, zero-cost policy, one env
    worker. Target <= 1 ms.
 3. Ray backend vs local backend, same worker count, calvin-expert episodes/s. Target >= 0.95x.
@@ -99,7 +99,7 @@ def added_latency_ms(n: int = 400) -> tuple[float, float]:
     direct.reset(s)
     ctx = mp.get_context("spawn")
     with tempfile.TemporaryDirectory() as tmp:
-        cfg = ServiceConfig(os.path.join(tmp, "p.sock"), os.urandom(16), max_batch=8, max_wait_ms=5)
+        cfg = ServiceConfig(os.path.join(tmp, "p.sock"), os.urandom(16), max_batch=8, max_wait_ms=20)
         parent, child = ctx.Pipe()
         svc = ctx.Process(target=serve_forever, args=("vla_bench.testing:SyntheticModel",
                                                       {"base_ms": 0, "per_item_ms": 0}, cfg, child), daemon=True)
@@ -123,6 +123,8 @@ def added_latency_ms(n: int = 400) -> tuple[float, float]:
 
 
 def backend_eps_per_s(backend: str, episodes: int, workers: int) -> float:
+    """Episodes/s of one evaluate() call. For Ray the cluster is up before the clock starts (as with
+    `ray start`); each run still starts its own env workers, as the local backend does."""
     from vla_bench.runner import EvalConfig, evaluate
 
     with tempfile.TemporaryDirectory() as tmp:
@@ -168,7 +170,7 @@ def main() -> int:
     ap = argparse.ArgumentParser()
     ap.add_argument("--seconds", type=float, default=20)
     ap.add_argument("--workers", type=int, default=8)
-    ap.add_argument("--episodes", type=int, default=8)
+    ap.add_argument("--episodes", type=int, default=32)
     ap.add_argument("--max-wait-ms", type=float, default=20.0)
     ap.add_argument("--skip-ray", action="store_true")
     ap.add_argument("--skip-udvla", action="store_true")
@@ -186,12 +188,17 @@ def main() -> int:
                  f"+{v - d:.3f} ms (target <= 1 ms)"))
     if not args.skip_ray:
         try:
-            import ray  # noqa: F401
+            import ray
 
-            local = backend_eps_per_s("local", args.episodes, 2)
+            ray.init(include_dashboard=False, log_to_driver=False, configure_logging=False)
+            before = backend_eps_per_s("local", args.episodes, 2)  # local, Ray, local: the load may drift
             rayr = backend_eps_per_s("ray", args.episodes, 2)
-            rows.append((f"calvin-expert episodes/s, {args.episodes} sequences, 2 workers",
-                         f"ray {rayr:.3f} vs local {local:.3f}", f"{rayr / local:.2f}x (target >= 0.95x)"))
+            after = backend_eps_per_s("local", args.episodes, 2)
+            ray.shutdown()
+            local = (before + after) / 2
+            rows.append((f"calvin-expert episodes/s, {args.episodes} sequences, 2 workers (Ray cluster already up)",
+                         f"ray {rayr:.3f} vs local {before:.3f} / {after:.3f} (before / after)",
+                         f"{rayr / local:.2f}x (target >= 0.95x)"))
         except ImportError:
             rows.append(("Ray backend", "ray not installed", "-"))
     if not args.skip_udvla:

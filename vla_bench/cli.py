@@ -29,8 +29,9 @@ def _add_eval(sub) -> None:
                    help="serve the policy from N processes that batch the requests of all env workers "
                         "(0 = every env worker builds its own copy)")
     p.add_argument("--max-batch", type=int, default=8, help="largest batch a policy service runs (default 8)")
-    p.add_argument("--max-wait-ms", type=float, default=5.0,
-                   help="longest a request waits for others to join its batch (default 5 ms)")
+    p.add_argument("--max-wait-ms", type=float, default=20.0,
+                   help="longest a request waits for others to join its batch (default 20 ms; a batch runs at "
+                        "once when every open episode is waiting)")
     p.add_argument("--device", help="device for the policy's model (e.g. cuda, cuda:1); passed as its device option")
     p.add_argument("--run-name", help="run directory name (default: SUITE-SPLIT-POLICY)")
     p.add_argument("--results-dir", default="results", help="parent folder of run directories")

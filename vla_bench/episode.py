@@ -45,7 +45,7 @@ class Job:
     service_addresses: tuple[str, ...] = ()
     service_authkey: bytes = b""
     max_batch: int = 8
-    max_wait_ms: float = 5.0
+    max_wait_ms: float = 20.0
     # Observers built in each worker: ("module:Factory", keyword arguments) pairs (e.g. the dataset recorder).
     observers: tuple[tuple[str, dict[str, Any]], ...] = ()
 

@@ -40,7 +40,7 @@ class EvalConfig:
     label: str | None = None
     policy_workers: int = 0      # 0: every env worker builds its own policy; N: N policy services
     max_batch: int = 8
-    max_wait_ms: float = 5.0
+    max_wait_ms: float = 20.0
     device: str | None = None    # passed to the policy as its ``device`` option
     ray_address: str | None = None
     image_size: int | None = None  # env image size (None: the policy's, else the protocol's)
