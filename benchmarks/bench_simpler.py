@@ -1,6 +1,6 @@
 """SimplerEnv speed: steps/s with and without rendering, the harness env against the bare ManiSkill loop.
 
-    VLA_BENCH_ASSETS=/work/shared/assets python benchmarks/bench_simpler.py [--tasks carrot,eggplant|all] [--steps 60]
+    VLA_BENCH_ASSETS=../shared/assets python benchmarks/bench_simpler.py [--tasks carrot,eggplant|all] [--steps 60]
 
 Random small actions (+-1 cm, +-0.05 rad, random gripper), one CPU env, prints a markdown table.
 """

@@ -1,7 +1,7 @@
 """Structure and consistency checks for the UD-VLA paper reference tables.
 
 The CSVs under ``vla_bench/reference/`` (package data) come from
-``/work/shared/reference/ud-vla-paper.tex`` (UD-VLA, ICLR 2026 submission);
+``../shared/reference/ud-vla-paper.tex`` (beside the repository) (UD-VLA, ICLR 2026 submission);
 see ``vla_bench/reference/README.md``.  These tests check:
 
 * each file has exactly the expected columns, with no duplicate rows;

@@ -13,7 +13,8 @@ from vla_bench.types import VlaBenchError
 
 pytestmark = pytest.mark.simpler
 
-SHARED = Path(os.environ.get("VLA_BENCH_ASSETS", "/work/shared/assets"))
+# The shared assets beside the repository unless VLA_BENCH_ASSETS says otherwise (as the Makefile does).
+SHARED = Path(os.environ.get("VLA_BENCH_ASSETS") or Path(__file__).resolve().parents[2] / "shared" / "assets")
 TASKS = ["PutSpoonOnTableClothInScene-v1", "PutCarrotOnPlateInScene-v1",
          "StackGreenCubeOnYellowCubeBakedTexInScene-v1", "PutEggplantInBasketScene-v1"]
 
