@@ -26,7 +26,7 @@ from typing import Any
 import numpy as np
 
 from vla_bench.metrics import wilson
-from vla_bench.report import Run, _clean, layout_of, load_runs, run_info
+from vla_bench.report import Run, _clean, layout_of, load_runs, output_folder, run_info
 from vla_bench.types import EpisodeResult, VlaBenchError
 
 COMPARE_SCHEMA_VERSION = 1
@@ -336,10 +336,7 @@ def _esc(x: Any) -> str:
 
 
 def write(c: Comparison, out_dir: Path) -> list[Path]:
-    out_dir = Path(out_dir)
-    if out_dir.exists() and not out_dir.is_dir():
-        raise VlaBenchError(f"compare output {out_dir} is a file, not a folder; pass --out FOLDER")
-    out_dir.mkdir(parents=True, exist_ok=True)
+    out_dir = output_folder(out_dir, "compare")
     paths = [out_dir / "compare.md", out_dir / "compare.json", out_dir / "compare.html"]
     paths[0].write_text(to_markdown(c))
     paths[1].write_text(to_json(c))
@@ -571,10 +568,7 @@ def robustness_json(r: Robustness) -> str:
 
 
 def write_robustness(r: Robustness, out_dir: Path) -> list[Path]:
-    out_dir = Path(out_dir)
-    if out_dir.exists() and not out_dir.is_dir():
-        raise VlaBenchError(f"robustness output {out_dir} is a file, not a folder; pass --out FOLDER")
-    out_dir.mkdir(parents=True, exist_ok=True)
+    out_dir = output_folder(out_dir, "robustness")
     paths = [out_dir / "robustness.md", out_dir / "robustness.json"]
     paths[0].write_text(robustness_markdown(r))
     paths[1].write_text(robustness_json(r))

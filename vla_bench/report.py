@@ -395,11 +395,17 @@ def to_json(tables: list[Table], runs: list[Run] | None = None) -> str:
     return json.dumps(_clean(doc), indent=2, default=str, allow_nan=False)
 
 
-def write_report(tables: list[Table], out_dir: Path, runs: list[Run] | None = None) -> list[Path]:
+def output_folder(out_dir: str | Path, what: str) -> Path:
+    """The folder a command writes into, created; a clear error when a file stands there."""
     out_dir = Path(out_dir)
     if out_dir.exists() and not out_dir.is_dir():
-        raise VlaBenchError(f"report output {out_dir} is a file, not a folder; pass --out FOLDER")
+        raise VlaBenchError(f"{what} output {out_dir} is a file, not a folder; pass --out FOLDER")
     out_dir.mkdir(parents=True, exist_ok=True)
+    return out_dir
+
+
+def write_report(tables: list[Table], out_dir: Path, runs: list[Run] | None = None) -> list[Path]:
+    out_dir = output_folder(out_dir, "report")
     paths = [out_dir / "report.md", out_dir / "report.json"]
     paths[0].write_text(to_markdown(tables))
     paths[1].write_text(to_json(tables, runs))
