@@ -18,7 +18,7 @@ from typing import Any, Protocol
 import numpy as np
 
 from vla_bench import registry
-from vla_bench.policy import PerSession, Session, as_policy
+from vla_bench.policy import Session, as_policy, describe
 from vla_bench.suite import EnvConfig
 from vla_bench.types import ActionError, EpisodeResult, EpisodeSpec, Observation, StepResult
 
@@ -251,10 +251,8 @@ class Worker:
 
     def policy_config(self) -> dict[str, Any]:
         """The policy as built (what the manifest records), including env-facing overrides."""
-        built = self.policy.inner if isinstance(self.policy, PerSession) else self.policy
-        return {"name": self.job.policy, "class": type(built).__name__, "options": self.policy.config(),
-                "cameras": None if self.policy.cameras is None else list(self.policy.cameras),
-                "image_size": self.env_config.image_size, "privileged": self.env_config.privileged}
+        return {**describe(self.policy, self.job.policy), "image_size": self.env_config.image_size,
+                "privileged": self.env_config.privileged}
 
     def run(self, spec: EpisodeSpec, attempt: int) -> EpisodeResult:
         return run_episode(self.env, self.policy, spec, self.job, attempt, self.observers)

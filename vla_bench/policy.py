@@ -171,6 +171,14 @@ class PerSession(SessionPolicy):
             fn()
 
 
+def describe(policy: SessionPolicy, name: str) -> dict[str, Any]:
+    """A policy as built: what the manifest records and what a served policy's clients need to know."""
+    built = policy.inner if isinstance(policy, PerSession) else policy
+    return {"name": name, "class": type(built).__name__, "options": policy.config(),
+            "cameras": None if policy.cameras is None else list(policy.cameras),
+            "image_size": policy.image_size, "privileged": bool(policy.privileged)}
+
+
 def as_policy(obj: Any, name: str) -> SessionPolicy:
     """``obj`` as a session policy: session-native ones pass through; a simple one (``reset``/``act``) is
     served per session; anything else is refused with what is missing."""

@@ -31,7 +31,8 @@ class PolicyActor:
 
     def __init__(self, policy: str, options: dict[str, Any], max_batch: int, max_wait_ms: float):
         from vla_bench import registry
-        from vla_bench.service import Batcher, describe
+        from vla_bench.policy import describe
+        from vla_bench.service import Batcher
 
         self.policy = as_policy(registry.make_policy(policy, **options), policy)
         self.info = describe(self.policy, policy)
@@ -58,15 +59,12 @@ class PolicyActor:
         return payload
 
     async def _drain(self) -> None:
-        while self.batcher.pending:
-            due = self.batcher.due(time.monotonic())
-            if due:
-                await asyncio.sleep(due)
-                continue
-            for fut, _, kind, payload in self.batcher.run():
-                if not fut.done():
-                    fut.set_result((kind, payload))
-            await asyncio.sleep(0)  # let waiting requests join the next batch
+        from vla_bench.service import drain
+
+        async def compute(batch):
+            return self.batcher.compute(batch)
+
+        await drain(self.batcher, compute)
 
 
 class RayServedPolicy(SessionPolicy):

@@ -24,7 +24,7 @@ import numpy as np
 
 from vla_bench import registry
 from vla_bench.episode import die_with_parent
-from vla_bench.policy import Session, SessionPolicy, as_policy
+from vla_bench.policy import Session, SessionPolicy, as_policy, describe
 from vla_bench.types import EpisodeSpec, Observation, VlaBenchError
 
 
@@ -49,14 +49,6 @@ class ServiceConfig:
             raise VlaBenchError(f"--max-batch must be >= 1, got {self.max_batch}")
         if self.max_wait_ms < 0:
             raise VlaBenchError(f"--max-wait-ms must be >= 0, got {self.max_wait_ms}")
-
-
-def describe(policy: SessionPolicy, name: str) -> dict[str, Any]:
-    """What an env worker needs to know about a served policy, and what the manifest records."""
-    inner = getattr(policy, "inner", policy)
-    return {"name": name, "class": type(inner).__name__, "options": policy.config(),
-            "cameras": None if policy.cameras is None else list(policy.cameras),
-            "image_size": policy.image_size, "privileged": bool(policy.privileged)}
 
 
 class Batcher:
@@ -124,6 +116,22 @@ class Batcher:
             except Exception:
                 out.append((p[0], p[1], "error", ("episode", _error_text())))
         return out
+
+
+async def drain(batcher: Batcher, compute) -> None:
+    """The asyncio side of a ``Batcher`` (the Ray policy actor, ``vla-bench serve``): run batches while
+    requests wait; ``compute(batch)`` is awaited and its replies resolve the requests' futures."""
+    import asyncio
+
+    while batcher.pending:
+        due = batcher.due(time.monotonic())
+        if due:
+            await asyncio.sleep(due)
+            continue
+        for fut, _, kind, payload in await compute(batcher.take()):
+            if not fut.done():
+                fut.set_result((kind, payload))
+        await asyncio.sleep(0)  # let requests that arrived meanwhile join the next batch
 
 
 def _error_text() -> str:

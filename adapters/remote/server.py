@@ -33,7 +33,7 @@ import traceback
 from typing import Any
 
 from vla_bench.policy import Session, as_policy
-from vla_bench.service import Batcher
+from vla_bench.service import Batcher, drain
 from vla_bench.types import ActionSpec, EpisodeSpec, VlaBenchError
 
 from . import protocol as P
@@ -219,22 +219,18 @@ class PolicyServer:
     async def _drain(self) -> None:
         """Run batches while requests wait: one ``act_batch`` at a time on the worker thread."""
         loop = asyncio.get_running_loop()
-        while self.batcher.pending:
-            due = self.batcher.due(time.monotonic())
-            if due:
-                await asyncio.sleep(due)
-                continue
-            batch = self.batcher.take()
-            self._busy_since = time.monotonic()
+
+        async def compute(batch):
+            self._busy_since = time.monotonic()  # for /healthz
             try:
                 replies = await loop.run_in_executor(self._executor, self.batcher.compute, batch)
             finally:
                 self._busy_since = None
             if any(kind == "action" for _, _, kind, _ in replies):
                 self._last_ok = time.monotonic()
-            for fut, _, kind, payload in replies:
-                if not fut.done():
-                    fut.set_result((kind, payload))
+            return replies
+
+        await drain(self.batcher, compute)
 
     # ------------------------------------------------------------------ sessions
     def _control(self, conn: _Connection, msg: dict) -> str:
