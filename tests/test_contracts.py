@@ -154,3 +154,20 @@ def test_malformed_list_option_is_an_error():
 
     with pytest.raises(VlaBenchError, match="not a valid list"):
         registry.parse_options(["seed=[1,2"])
+
+
+class OldSuite:
+    """A suite written before suites declared their report and packages."""
+
+    name, default_split = "old", "main"
+
+    def splits(self):
+        return ["main"]
+
+
+def test_a_suite_missing_contract_members_is_refused_clearly(monkeypatch):
+    from vla_bench.types import VlaBenchError
+
+    monkeypatch.setattr(sys.modules[__name__], "OldSuite", OldSuite)
+    with pytest.raises(VlaBenchError, match="lacks report, packages, tasks, episodes, protocol, make_env, options"):
+        registry.make_suite(f"{__name__}:OldSuite")

@@ -163,8 +163,17 @@ def _construct(kind: str, name: str, factory: Callable[..., Any], options: dict[
     return factory(**options)
 
 
+SUITE_MEMBERS = ("name", "default_split", "report", "packages", "splits", "tasks", "episodes", "protocol",
+                 "make_env", "options")
+
+
 def make_suite(name: str, **options: Any) -> Any:
     suite = _construct("suite", name, resolve("suite", name), options)
+    missing = [m for m in SUITE_MEMBERS if not hasattr(suite, m)]
+    if missing:  # a third-party suite written against an older contract: say what to add
+        raise VlaBenchError(f"suite {name!r} ({type(suite).__name__}) lacks {', '.join(missing)} of the Suite "
+                            "contract (vla_bench.suite.Suite; `report` may be vla_bench.suite.default_layout(name), "
+                            "`packages` the distributions to record, e.g. ())")
     return suite
 
 
