@@ -52,7 +52,6 @@ class UDVLAPolicy(BasePolicy):
                  chunk: int | None = None, action_len: int | None = None, rotation: str = "maniskill3") -> None:
         if decoder not in DECODERS:
             raise VlaBenchError(f"udvla: unknown decoder {decoder!r}; choose one of {', '.join(DECODERS)}")
-        self._options = {k: v for k, v in locals().items() if k not in ("self", "__class__")}
         if str(device).startswith("cuda") and not torch.cuda.is_available():
             raise VlaBenchError(f"udvla: device={device!r} but torch sees no CUDA device")
         self.decoder, self.seed, self.device, self.temperature = decoder, int(seed), device, float(temperature)
