@@ -78,3 +78,12 @@ def test_a_ray_run_and_a_local_run_resume_into_each_other_with_a_served_policy(c
     assert len(rows) == 4 and len(results) == 4  # the two Ray episodes were not rerun
     direct = evaluate(cfg(tmp_path, "direct", "local", 4, workers=1))
     assert final(direct)[1] == results
+
+
+def test_an_unreachable_ray_address_is_a_clear_error_not_a_hang(tmp_path):
+    from vla_bench.cli import main
+
+    t0 = time.time()
+    code = main(["eval", "--suite", "vla_bench.testing:ToySuite", "--policy", "vla_bench.testing:ToyExpert",
+                 "--backend", "ray", "--ray-address", "127.0.0.1:1", "--results-dir", str(tmp_path), "--no-progress"])
+    assert code == 2 and time.time() - t0 < 30

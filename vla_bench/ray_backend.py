@@ -130,6 +130,8 @@ class RayBackend:
         self.init_options = dict(init_options or {})
 
     def _init(self) -> bool:
+        if self.address and self.address != "auto":
+            _check_reachable(self.address)  # ray.init would retry an unreachable address for minutes
         if ray.is_initialized():
             return False
         opts = {"include_dashboard": False, "log_to_driver": False, "configure_logging": False,
@@ -248,6 +250,19 @@ class RayBackend:
             raise VlaBenchError(f"could not start a Ray worker:\n{msg}") from None
         except LOST as exc:
             raise VlaBenchError(f"a Ray worker died while starting up: {str(exc).splitlines()[0]}") from None
+
+
+def _check_reachable(address: str, timeout: float = 5.0) -> None:
+    import socket
+
+    host, sep, port = address.removeprefix("ray://").rpartition(":")
+    if not sep or not port.isdigit():
+        raise VlaBenchError(f"--ray-address must be auto or HOST:PORT, got {address!r}")
+    try:
+        socket.create_connection((host, int(port)), timeout=timeout).close()
+    except OSError as exc:
+        raise VlaBenchError(f"no Ray cluster answers at {address} ({exc}); start one there with "
+                            f"`ray start --head --port {port}` or pass --ray-address auto") from None
 
 
 def _lost(spec: EpisodeSpec, attempt: int, t0: float, reason: str) -> EpisodeResult:
