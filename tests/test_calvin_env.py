@@ -250,3 +250,22 @@ def test_protocol_and_episode_specs(suite, episodes):
     assert [e.episode_id for e in suite.episodes("ABCD_D")] == [e.episode_id for e in episodes]
     dev = make_suite("calvin", num_sequences=500).protocol("ABC_D").deviations
     assert any("num_sequences=500" in d for d in dev)
+
+
+def test_chain_length_cuts_every_sequence_and_is_a_deviation(episodes, state_env):
+    short = make_suite("calvin", chain_length=1)
+    eps = short.episodes("ABC_D")
+    assert [e.episode_id for e in eps] == [e.episode_id for e in episodes]
+    assert all(e.subtasks == f.subtasks[:1] and e.instructions == f.instructions[:1] for e, f in zip(eps, episodes))
+    pr = short.protocol("ABC_D")
+    assert pr.constants["chain_length"] == 1 and pr.fingerprint() != make_suite("calvin").protocol("ABC_D").fingerprint()
+    assert any(d.startswith("chain_length=1") for d in pr.deviations)
+    assert not any("chain_length" in d for d in make_suite("calvin").protocol("ABC_D").deviations)
+    # a one-subtask episode terminates with success on its first subtask
+    spec = _spec(["open_drawer"])
+    state_env.reset(spec)
+    _set_joint(state_env, "base__drawer", 0.2)
+    res = state_env.step(np.zeros(7))
+    assert res.terminated and res.success and res.subtasks_completed == 1
+    with pytest.raises(VlaBenchError, match="chain_length"):
+        make_suite("calvin", chain_length=6)

@@ -37,7 +37,7 @@ ABSOLUTE_SPEC = ActionSpec(
 
 
 def deviations(num_sequences: int, scene: str, action_mode: str, renderer: str,
-               fresh_physics: bool = True) -> tuple[str, ...]:
+               fresh_physics: bool = True, chain_length: int = CHAIN_LENGTH) -> tuple[str, ...]:
     dev = []
     if num_sequences != NUM_SEQUENCES:
         dev.append(f"num_sequences={num_sequences} (official 1000)")
@@ -51,13 +51,17 @@ def deviations(num_sequences: int, scene: str, action_mode: str, renderer: str,
     if not fresh_physics:
         dev.append("fresh_physics=False: the PyBullet world is reused across episodes, so an episode's "
                    "physics can depend on the episodes its worker ran before")
+    if chain_length != CHAIN_LENGTH:
+        dev.append(f"chain_length={chain_length}: each sequence is cut to its first {chain_length} subtask(s) "
+                   f"(official {CHAIN_LENGTH}); Avg. Len. is out of {chain_length}, not comparable to published rows")
     return tuple(dev)
 
 
 def make_protocol(split: str, opts: dict[str, Any], tasks: list[str], sequence_version: str,
                   sequences_sha256: str | None, checksums: dict[str, str]) -> EvalProtocol:
     constants = {
-        "ep_len": EP_LEN, "chain_length": CHAIN_LENGTH, "num_sequences": opts["num_sequences"],
+        "ep_len": EP_LEN, "chain_length": opts.get("chain_length", CHAIN_LENGTH),
+        "num_sequences": opts["num_sequences"],
         "eval_scene": opts["scene"], "train_scenes": SPLITS[split],
         "cameras": {"rgb_static": [200, 200], "rgb_gripper": [84, 84]},
         "physics_hz": PHYSICS_HZ, "substeps": PHYSICS_HZ // CONTROL_HZ,
@@ -74,6 +78,6 @@ def make_protocol(split: str, opts: dict[str, Any], tasks: list[str], sequence_v
         suite="calvin", split=split, version=VERSION, control_hz=CONTROL_HZ, reset_policy_each_subtask=True,
         max_steps={t: EP_LEN for t in tasks}, constants=constants,
         deviations=deviations(opts["num_sequences"], opts["scene"], opts["action_mode"], opts["renderer"],
-                              opts.get("fresh_physics", True)),
+                              opts.get("fresh_physics", True), opts.get("chain_length", CHAIN_LENGTH)),
         asset_checksums=checksums,
     )

@@ -40,7 +40,8 @@ class CalvinSuite(Configurable):
     """CALVIN under its official protocol. Options (any non-default one is a listed deviation):
     ``num_sequences`` (official 1000), ``scene`` (official D), ``action_mode`` (official relative),
     ``renderer`` ("tiny" or "egl"), ``fresh_physics`` (official True: a fresh PyBullet world per episode, so
-    no episode depends on what its worker ran before)."""
+    no episode depends on what its worker ran before), ``chain_length`` (official 5: every sequence is cut to its
+    first k subtasks; recording or evaluating single subtasks, e.g. a small trained model's first subtask)."""
 
     name = "calvin"
     default_split = P.DEFAULT_SPLIT
@@ -48,7 +49,8 @@ class CalvinSuite(Configurable):
     packages = P.PACKAGES
 
     def __init__(self, num_sequences: int = sequences.NUM_SEQUENCES, scene: str = "D",
-                 action_mode: str = "relative", renderer: str = "tiny", fresh_physics: bool = True):
+                 action_mode: str = "relative", renderer: str = "tiny", fresh_physics: bool = True,
+                 chain_length: int = P.CHAIN_LENGTH):
         if isinstance(num_sequences, bool) or not isinstance(num_sequences, int) or not 1 <= num_sequences <= 10000:
             raise VlaBenchError(f"CALVIN num_sequences must be an integer in 1..10000, got {num_sequences!r}")
         if scene not in ("A", "B", "C", "D"):
@@ -59,6 +61,9 @@ class CalvinSuite(Configurable):
             raise VlaBenchError(f"unknown CALVIN renderer {renderer!r}; choose one of {', '.join(P.RENDERERS)}")
         if not isinstance(fresh_physics, bool):
             raise VlaBenchError(f"CALVIN fresh_physics must be true or false, got {fresh_physics!r}")
+        if isinstance(chain_length, bool) or not isinstance(chain_length, int) or not 1 <= chain_length <= P.CHAIN_LENGTH:
+            raise VlaBenchError(f"CALVIN chain_length must be an integer in 1..{P.CHAIN_LENGTH}, got {chain_length!r}")
+        self.chain_length = chain_length
         self.num_sequences, self.scene = num_sequences, scene
         self.action_mode, self.renderer, self.fresh_physics = action_mode, renderer, fresh_physics
 
@@ -75,6 +80,7 @@ class CalvinSuite(Configurable):
         out = []
         for i, (cond, chain) in enumerate(sequences.official_sequences(self.num_sequences)):
             robot_obs, scene_obs = sequences.condition_to_obs(cond)
+            chain = tuple(chain)[:self.chain_length]
             out.append(EpisodeSpec(
                 suite=self.name, split=split, episode_id=f"seq{i:04d}", index=i, task=chain[0],
                 subtasks=tuple(chain), seed=sequences.condition_seed(cond),
@@ -86,7 +92,8 @@ class CalvinSuite(Configurable):
         return out
 
     def deviations(self) -> tuple[str, ...]:
-        return P.deviations(self.num_sequences, self.scene, self.action_mode, self.renderer, self.fresh_physics)
+        return P.deviations(self.num_sequences, self.scene, self.action_mode, self.renderer, self.fresh_physics,
+                            self.chain_length)
 
     def protocol(self, split: str | None = None) -> EvalProtocol:
         split = check_split(self, split)
