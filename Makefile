@@ -74,21 +74,22 @@ report: install-calvin
 	@if [ -z "$(strip $(REPORT_RUNS))" ]; then echo "no runs under results/: run make eval first"; exit 1; fi
 	$(VENV)/bin/vla-bench report $(REPORT_RUNS) --reference --format html --out results/report
 
-# CPU recipe of docs/training.md: record the CALVIN expert on articulated subtasks (a documented task filter),
+# CPU recipe of docs/training.md: record the CALVIN expert on articulated first subtasks (a documented task filter),
 # train a small UD-VLA on it, evaluate it beside random and zero on the same episodes.
 TRAIN_DIR ?= results/udvla-demo
 TRAIN_TASKS ?= open_drawer close_drawer move_slider_left move_slider_right turn_on_lightbulb turn_off_lightbulb turn_on_led turn_off_led
-TRAIN_PER_TASK ?= 6
-# the first 8 sequences per task: 6 were recorded, 2 are unseen (train_report gives both subsets)
-TRAIN_EVAL_SEL ?= $(TASK_ARGS) --episodes-per-task 8
+TRAIN_PER_TASK ?= 10
+# the first 14 sequences per task: 10 were recorded, 4 are unseen (train_report gives both subsets)
+TRAIN_EVAL_SEL ?= $(TASK_ARGS) --episodes-per-task 14
 TRAIN_CONFIG ?= docs/train-demo.yaml
 TRAIN_STEPS_DECODE ?= 24
 TASK_ARGS = $(foreach t,$(TRAIN_TASKS),--task $(t))
-EVAL_COMMON = --suite calvin --split D_D $(TRAIN_EVAL_SEL) --workers 2 \
+# chain_length=1: only each sequence's first (articulated) subtask is recorded and evaluated (a listed deviation)
+EVAL_COMMON = --suite calvin --split D_D --suite-arg chain_length=1 $(TRAIN_EVAL_SEL) --workers 2 \
 	--results-dir $(TRAIN_DIR)/eval --no-report
 
 train-demo-record: install-calvin assets-calvin
-	$(VENV)/bin/vla-bench record --suite calvin --split D_D --policy calvin-expert $(TASK_ARGS) \
+	$(VENV)/bin/vla-bench record --suite calvin --split D_D --suite-arg chain_length=1 --policy calvin-expert $(TASK_ARGS) \
 		$(foreach t,$(TRAIN_TASKS),--subtask $(t)) --episodes-per-task $(TRAIN_PER_TASK) --image-size 64 \
 		--workers 2 --out $(TRAIN_DIR)/data
 

@@ -12,12 +12,12 @@ layers: 4
 heads: 4
 kv_heads: 2
 intermediate_size: 384
-steps: 900
+steps: 3000
 batch_size: 16
 lr: 0.001
-warmup: 60
+warmup: 100
 grad_clip: 5.0
 omega: 0.5
-checkpoint_every: 250
-holdout_episodes: 2
+checkpoint_every: 500
+holdout_episodes: 4
 threads: 1
