@@ -277,6 +277,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--config", help="YAML file of TrainConfig fields")
     p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="override a config field")
     p.add_argument("--no-progress", action="store_true")
+    from vla_bench.adapters.udvla.ablate import add_parser as add_ablate_parser
+
+    add_ablate_parser(sub)
     return parser
 
 
@@ -307,7 +310,8 @@ def _cmd_robustness(args) -> int:
 
 
 COMMANDS = {"eval": _cmd_eval, "report": _cmd_report, "list": _cmd_list, "assets": _cmd_assets,
-            "serve": _cmd_serve, "compare": _cmd_compare, "robustness": _cmd_robustness, "record": lambda a: _record(a), "train": lambda a: _train(a)}
+            "serve": _cmd_serve, "compare": _cmd_compare, "robustness": _cmd_robustness, "record": lambda a: _record(a), "train": lambda a: _train(a),
+            "ablate": lambda a: _ablate(a)}
 
 
 def _record(args) -> int:
@@ -320,6 +324,12 @@ def _train(args) -> int:
     from vla_bench.adapters.udvla.train_udvla import cmd_train
 
     return cmd_train(args)
+
+
+def _ablate(args) -> int:
+    from vla_bench.adapters.udvla.ablate import cmd_ablate
+
+    return cmd_ablate(args)
 
 
 def _sigterm_as_interrupt(signum, frame) -> None:

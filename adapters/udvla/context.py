@@ -75,7 +75,8 @@ class PrefixContext:
 
     def _allowed(self, full: torch.Tensor, start: int) -> torch.Tensor:
         seg = full[start:][None]
-        levels = token_levels(full, self.layout)[start:][None] if self.rule == "token_level" else None
+        levels = (token_levels(full, self.layout)[start:][None] if self.rule in ("token_level", "bidirectional")
+                  else None)
         return build_allowed(self.rule, seg, self.layout, past_len=start, levels=levels)
 
     def _bias(self, full: torch.Tensor, start: int) -> torch.Tensor:
@@ -183,7 +184,8 @@ class BatchContext:
         key = (start, len(seg), hit.tolist(), seg[hit].tolist())
         memo = self._mask_memo.get(b)
         if memo is None or memo[0] != key:
-            levels = token_levels(full, self.layout)[start:][None] if self.rule == "token_level" else None
+            levels = (token_levels(full, self.layout)[start:][None]
+                      if self.rule in ("token_level", "bidirectional") else None)
             allowed = build_allowed(self.rule, seg[None], self.layout, past_len=start, levels=levels)[0]
             self._mask_memo[b] = memo = (key, allowed)
         return memo

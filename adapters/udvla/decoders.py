@@ -141,6 +141,12 @@ def id_decode(ctx: PrefixContext, window: torch.Tensor, image_steps: int = 64, a
     carry = (variant == "released") if carry_temperature is None else bool(carry_temperature)
     boa = int((window == lay.BOA).nonzero()[0])
     g = torch.Generator(device=ctx.prefix.device).manual_seed(int(seed))
+    if boa == 0:  # an actions-only window (no visual chain of thought): only the action phase
+        act = jd3p_decode(ctx, window, steps=action_steps, temperature=temperature, variant=variant,
+                          eoa_freeze=True, generator=g)
+        return DecodeResult(act.window, act.positions, ctx.forwards - fw0, time.perf_counter() - t0,
+                            {"decoder": "id", "image_steps": 0, "action_steps": action_steps,
+                             "carry_temperature": carry})
     img = jd3p_decode(ctx, window[:boa], steps=image_steps, temperature=temperature, variant=variant, generator=g)
     ctx.extend(img.window)
     act = jd3p_decode(ctx, window[boa:], steps=action_steps, temperature=temperature, variant=variant,

@@ -33,6 +33,7 @@ class TokenLayout:
     fast_vocab: int = 1024
     text_len: int = 64
     header_chars: str = ""  # header characters allowed at image positions ("" = those of this layout's views)
+    future_image: bool = True  # False: no visual chain of thought, the gen window is the action window only
 
     def __post_init__(self) -> None:
         if self.base <= 24:
@@ -106,8 +107,17 @@ class TokenLayout:
         return sum(self.view_len(h, w) for _, h, w in self.views)
 
     @property
+    def future_len(self) -> int:
+        """Positions of the generated future frame in the gen window (0 without ``future_image``)."""
+        return self.image_len if self.future_image else 0
+
+    @property
     def gen_len(self) -> int:
-        return self.image_len + self.action_len
+        return self.future_len + self.action_len
+
+    def gen_window(self) -> list[int]:
+        """The init gen window: the masked future frame (when the layout has one) + the masked action window."""
+        return (self.masked_frame() if self.future_image else []) + self.masked_action_window()
 
     def frame(self, codes_per_view) -> list[int]:
         if len(codes_per_view) != len(self.views):

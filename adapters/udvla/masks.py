@@ -7,6 +7,10 @@ cached column is visible):
 - ``released``: what the released code builds from the ids alone (one bidirectional span from the first
   BOI through EOA; text and post-EOA tokens causal; PAD keys blocked).
 - ``causal``: lower-triangular, PAD keys blocked.
+- ``bidirectional``: the prefix as in ``token_level`` (text causal, current image one bidirectional block),
+  and everything generated after it (future image + action window) one bidirectional block that sees the
+  prefix (the paper's "Bidirectional" row of its attention ablation). The prefix never sees the generated
+  block, so prefix KV caching stays exact.
 ``additive`` turns a bool mask into the [B, 1, L, P+L] bias the Emu3 layers add to their scores.
 """
 from __future__ import annotations
@@ -16,7 +20,7 @@ import torch
 from vla_bench.adapters.udvla.layout import TokenLayout
 from vla_bench.types import VlaBenchError
 
-RULES = ("token_level", "released", "causal")
+RULES = ("token_level", "released", "causal", "bidirectional")
 
 
 def token_levels(ids: torch.Tensor, layout: TokenLayout, n_views: int | None = None) -> torch.Tensor:
@@ -36,6 +40,13 @@ def token_levels(ids: torch.Tensor, layout: TokenLayout, n_views: int | None = N
     levels = torch.where(after_boa, last_frame + 1, frame_level)
     levels = torch.where(ids == layout.PAD, torch.full_like(levels, -1), levels)
     return levels[0] if squeeze else levels
+
+
+def bidirectional_levels(levels: torch.Tensor) -> torch.Tensor:
+    """``token_levels`` with every level above the current frame (future frames, the action window) merged
+    into one generated block (level 2); text 0, the current frame 1 and PAD -1 are kept."""
+    levels = torch.as_tensor(levels)
+    return torch.where(levels >= 2, torch.full_like(levels, 2), levels)
 
 
 def _block_ids(values: torch.Tensor) -> torch.Tensor:
@@ -92,10 +103,13 @@ def causal_allowed(ids: torch.Tensor, layout: TokenLayout, past_len: int = 0) ->
 
 def build_allowed(rule: str, ids: torch.Tensor, layout: TokenLayout, past_len: int = 0,
                   levels: torch.Tensor | None = None) -> torch.Tensor:
-    """Dispatch by rule name. ``levels`` (token_level only) must cover the same L tokens as ``ids``."""
-    if rule == "token_level":
+    """Dispatch by rule name. ``levels`` (token_level and bidirectional: the ``token_levels`` of the whole
+    sequence, sliced) must cover the same L tokens as ``ids``."""
+    if rule in ("token_level", "bidirectional"):
         if levels is None:
             levels = token_levels(ids, layout)
+        if rule == "bidirectional":
+            levels = bidirectional_levels(levels)
         return token_level_allowed(levels, past_len)
     if rule == "released":
         return released_allowed(ids, layout, past_len)

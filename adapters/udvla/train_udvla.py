@@ -69,6 +69,7 @@ class TrainConfig:
     threads: int = 0                # torch threads (0: leave as is)
     max_frames: int = 0             # use at most this many frames (0: all)
     holdout_episodes: int = 0       # the last N episodes are not trained on (train_report measures on them)
+    visual_cot: bool = True         # False: no future image in the sequence (actions only; vla-bench ablate)
 
     @classmethod
     def from_yaml(cls, path: str | None, overrides: dict[str, Any] | None = None) -> TrainConfig:
@@ -102,7 +103,14 @@ class TrainConfig:
     def model_dict(self) -> dict:
         """The fields that shape the data and the model (a resume must match them)."""
         skip = {"steps", "checkpoint_every", "threads"}
-        return {k: v for k, v in dataclasses.asdict(self).items() if k not in skip}
+        d = {k: v for k, v in dataclasses.asdict(self).items() if k not in skip}
+        for k in _ADDED_FIELDS:  # at their defaults they change nothing: OUT folders trained before them resume
+            if d.get(k) == getattr(TrainConfig, k):
+                d.pop(k, None)
+        return d
+
+
+_ADDED_FIELDS = ("visual_cot",)  # fields added after checkpoints existed (omitted from model_dict at defaults)
 
 
 # ---------------------------------------------------------------------------------------------- data
@@ -279,7 +287,7 @@ def prepare(cfg: TrainConfig, data: str, out: Path, log=print) -> dict[str, Any]
     max_tok = max(len(t) for t in tokens)
     views = tuple((("static", "gripper")[i] if i < 2 else f"view{i}", g, g) for i, g in enumerate(cfg.grids))
     layout = TokenLayout(base=256 + cfg.fast_vocab, codebook=cfg.vq_codebook, views=views, action_len=max_tok + 4,
-                         fast_vocab=cfg.fast_vocab, text_len=cfg.text_len)
+                         fast_vocab=cfg.fast_vocab, text_len=cfg.text_len, future_image=bool(cfg.visual_cot))
     text = ByteTextTokenizer()
     instr = {s: text.encode(s, max_len=cfg.text_len) for s in set(fr.instruction)}
     future = np.minimum(np.arange(len(seg_end)) + cfg.future_offset, seg_end - 1)
@@ -300,7 +308,8 @@ def make_samples(p: dict, idx) -> list:
 
     lay, codes = p["layout"], p["codes"]
     return [stage2_sample(lay, p["text"][i], [c[i].tolist() for c in codes],
-                          [c[p["future"][i]].tolist() for c in codes], p["tokens"][i]) for i in idx]
+                          [c[p["future"][i]].tolist() for c in codes] if lay.future_image else None,
+                          p["tokens"][i]) for i in idx]
 
 
 # ---------------------------------------------------------------------------------------------- training

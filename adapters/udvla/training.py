@@ -15,18 +15,25 @@ IGNORE = -100
 
 @dataclass
 class Sample:
-    """One sequence: ids plus the [start, end) of its future-image window and its action window
-    (BOA..EOA, padding excluded); ``levels`` are the hybrid-mask levels of the clean sequence."""
+    """One sequence: ids plus the [start, end) of its future-image window (None: an actions-only sequence,
+    no visual chain of thought) and its action window (BOA..EOA, padding excluded); ``levels`` are the
+    hybrid-mask levels of the clean sequence."""
 
     ids: torch.Tensor
-    image_span: tuple[int, int]
+    image_span: tuple[int, int] | None
     action_span: tuple[int, int] | None
     levels: torch.Tensor
 
 
 def stage2_sample(layout: TokenLayout, text_ids, current_codes, future_codes, fast_tokens) -> Sample:
-    """[BOS, text][current views][future views][BOA, actions, EOA, MASK...] (spec 1.4)."""
+    """[BOS, text][current views][future views][BOA, actions, EOA, MASK...] (spec 1.4). A layout without
+    ``future_image`` (or ``future_codes=None``) gives [BOS, text][current views][BOA, actions, EOA, MASK...]."""
     prefix = layout.prefix(text_ids, current_codes)
+    if future_codes is None or not layout.future_image:
+        act = layout.action_window(fast_tokens)
+        ids = torch.tensor(prefix + act)
+        a0 = len(prefix)
+        return Sample(ids, None, (a0, a0 + len(fast_tokens) + 2), token_levels(ids, layout))
     fut = layout.frame(future_codes)
     act = layout.action_window(fast_tokens)
     ids = torch.tensor(prefix + fut + act)
@@ -66,7 +73,8 @@ def corrupt(sample: Sample, layout: TokenLayout, generator: torch.Generator, fix
     """Mask-predict corruption (spec 3.2): per window draw u, mark max(1, round(p*len)) positions of a
     random permutation, keep only maskable ones (fixbe). Returns (inputs, labels)."""
     inputs, labels = sample.ids.clone(), torch.full_like(sample.ids, IGNORE)
-    spans = [(sample.image_span, False)] + ([(sample.action_span, True)] if sample.action_span else [])
+    spans = (([(sample.image_span, False)] if sample.image_span else [])
+             + ([(sample.action_span, True)] if sample.action_span else []))
     for span, is_action in spans:
         length = span[1] - span[0]
         u = float(torch.rand((), generator=generator))
