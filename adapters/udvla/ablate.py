@@ -105,6 +105,7 @@ class EvalSelection:
     steps: int = 24                    # JD3P steps
     id_steps: list[int] | None = None  # ID image + action steps (default: steps, steps // 2, as train_report)
     episode_timeout: float | None = None
+    policy_args: dict[str, Any] = field(default_factory=dict)  # more udvla options, the same for every cell
 
 
 @dataclass
@@ -226,13 +227,18 @@ class AblateConfig:
                                         f"{', '.join(ABLATIONS[a])}")
             if len(set(variants)) != len(variants):
                 raise VlaBenchError(f"ablate: ablation {a!r} lists a variant twice")
-        fixed = sorted(set(self.train) & (SEQUENCE_ONLY_FIELDS - {"seed"}))
+        fixed = sorted(set(self.train) & {"mask_rule", "visual_cot"})
         if fixed:
             raise VlaBenchError(f"ablate: train sets {', '.join(fixed)}, which the variants set; leave them out")
         if "seed" in self.train:
             raise VlaBenchError("ablate: set the seeds with seeds: [..], not train.seed")
         if self.eval.workers < 0 or self.eval.steps < 1 or self.speed_calls < 0:
             raise VlaBenchError("ablate: eval.workers >= 0, eval.steps >= 1 and speed_calls >= 0 are required")
+        clash = sorted(set(self.eval.policy_args) & {"checkpoint", "decoder", "mask", "steps", "image_steps",
+                                                       "action_steps"})
+        if clash:
+            raise VlaBenchError(f"ablate: eval.policy_args sets {', '.join(clash)}, which the variants and "
+                                "eval.steps / eval.id_steps decide")
         if self.eval.id_steps is not None and len(self.eval.id_steps) != 2:
             raise VlaBenchError("ablate: eval.id_steps must be [image_steps, action_steps]")
         self.base_train_config()  # unknown TrainConfig fields fail here, before anything runs
@@ -300,7 +306,7 @@ def plan(cfg: AblateConfig) -> list[Cell]:
 
 
 def policy_options(cfg: AblateConfig, model_dir: Path, decoder: str) -> dict[str, Any]:
-    opts: dict[str, Any] = {"checkpoint": str(model_dir), "decoder": decoder}
+    opts: dict[str, Any] = {**cfg.eval.policy_args, "checkpoint": str(model_dir), "decoder": decoder}
     if decoder == "jd3p":
         opts["steps"] = cfg.eval.steps
     elif decoder == "id":
