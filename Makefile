@@ -17,7 +17,7 @@ export VLA_BENCH_ASSETS ?= $(abspath ../shared/assets)
 endif
 
 .PRECIOUS: $(VENV)/.stamp-%
-.PHONY: eval test bench bench-decoding report install install-% system clean help train-demo train-demo-record train-demo-train train-demo-eval
+.PHONY: eval test bench bench-decoding report install install-% system clean help train-demo train-demo-record train-demo-train train-demo-eval ablate
 
 help:
 	@echo "make eval [SUITE=calvin|libero|simpler] [POLICY=...] [EPISODES=3] [WORKERS=1] [ARGS='...']"
@@ -111,3 +111,12 @@ train-demo: train-demo-record train-demo-train train-demo-eval
 
 clean:
 	rm -rf $(VENV) *.egg-info .pytest_cache
+
+# The UD-VLA paper's ablations at small scale (docs/ablations.md): `vla-bench ablate --preset small` on the
+# train-demo recording. ABLATE_ARGS adds options, e.g. ABLATE_ARGS='--set seeds=0,1 --set eval.episodes_per_task=2'.
+ABLATE_DATA ?= $(TRAIN_DIR)/data
+ABLATE_OUT ?= results/ablate
+ABLATE_ARGS ?=
+ablate: install-all
+	@test -f $(ABLATE_DATA)/meta/info.json || { echo "no dataset at $(ABLATE_DATA): run make train-demo-record first"; exit 1; }
+	OMP_NUM_THREADS=1 $(VENV)/bin/vla-bench ablate --preset small --data $(ABLATE_DATA) --out $(ABLATE_OUT) $(ABLATE_ARGS)
