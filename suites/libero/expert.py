@@ -131,7 +131,7 @@ class LiberoExpertPolicy(BasePolicy):
         gap = float(obs.state["robot0_gripper_qpos"][0] - obs.state["robot0_gripper_qpos"][1])
         eef = np.asarray(obs.state["robot0_eef_pos"], dtype=np.float64)
         rot = Rotation.from_quat(obs.state["robot0_eef_quat"]).as_matrix()
-        ctx = M.Ctx(p, eef, rot, gap, self.gain)
+        ctx = M.Ctx(p, eef, rot, gap, self.gain, q=obs.state.get("robot0_joint_pos"))
         while self.current < len(self.skills):
             action = self.skills[self.current].step(ctx)
             if action is not None:

@@ -25,6 +25,8 @@ FINGER_REACH = 0.048  # fingertip distance from the hand centre when open
 DOWN = np.array([0.0, 0.0, -1.0])
 UP = np.array([0.0, 0.0, 1.0])
 TILT = 0.8  # PushHandle: horizontal lean of the fingers per unit down
+ELBOW_LIMIT = -0.0698  # Panda joint 4's upper limit: the elbow straight
+ELBOW_MARGIN = 0.35  # joint 4 this close (rad) to its limit: the OSC can stall (see ``move``)
 
 
 # -- geometry and control helpers -----------------------------------------------------------------
@@ -45,11 +47,17 @@ def flat(v: np.ndarray) -> np.ndarray:
     return v / (np.linalg.norm(v) + 1e-9)
 
 
-def move(ctx, target, axis, grip, max_speed: float = 1.0, pointing=DOWN, gain: float | None = None) -> np.ndarray:
-    """P-control of the hand towards ``target`` (m, world) and the hand frame ``hand_rotation(axis, pointing)``."""
+def move(ctx, target, axis, grip, max_speed: float = 1.0, pointing=DOWN, gain: float | None = None,
+         free_tilt: bool = False) -> np.ndarray:
+    """P-control of the hand towards ``target`` (m, world) and the hand frame ``hand_rotation(axis, pointing)``.
+    ``free_tilt``: while the elbow is near straight, correct only the hand's yaw. There the OSC's orientation
+    torque cancels the position torque (a far reach, e.g. carrying to a plate at the arm's edge) and the hand
+    stalls; letting the hand pitch a little lets it move and the elbow bend again."""
     k = ctx.gain if gain is None else gain
     dpos = np.clip(k * (np.asarray(target) - ctx.eef) / POS_SCALE, -max_speed, max_speed)
     err = Rotation.from_matrix(hand_rotation(axis, pointing) @ ctx.rot.T).as_rotvec()
+    if free_tilt and ctx.q is not None and ELBOW_LIMIT - float(ctx.q[3]) < ELBOW_MARGIN:
+        err[:2] = 0.0
     drot = np.clip(k * err / ROT_SCALE, -1.0, 1.0)
     return np.concatenate([dpos, drot, [grip]])
 
@@ -81,8 +89,9 @@ def joint_state_holds(art: dict[str, Any], kind: str) -> bool:
 class Ctx:
     """What a skill sees each step."""
 
-    def __init__(self, p, eef, rot, finger_gap, gain):
+    def __init__(self, p, eef, rot, finger_gap, gain, q=None):
         self.p, self.eef, self.rot, self.finger_gap, self.gain = p, eef, rot, finger_gap, gain
+        self.q = None if q is None else np.asarray(q, dtype=np.float64)  # arm joint angles
 
 
 class Skill:
@@ -407,13 +416,13 @@ class PickPlace(Skill):
             target[:2] = g["lift_xy"]
             if eef[2] > lift_z - 0.015 or self.t_phase > 50:
                 self._set("carry")
-            return move(ctx, target, g["axis"], CLOSE)
+            return move(ctx, target, g["axis"], CLOSE, free_tilt=True)
         offset = eef - obj_pos  # follow the object as it sits in the hand now
         over = np.array([dest[0] + offset[0], dest[1] + offset[1], lift_z])
         if self.phase == "carry":
             if np.linalg.norm((over - eef)[:2]) < 0.01 or self.t_phase > 80:
                 self._set("lower")
-            return move(ctx, over, g["axis"], CLOSE)
+            return move(ctx, over, g["axis"], CLOSE, free_tilt=True)
         if self.phase == "lower":
             bottom = float(o["aabb"][0][2])
             release_z = eef[2] - (bottom - (clear + 0.02))
@@ -422,7 +431,7 @@ class PickPlace(Skill):
             stalled = len(g["lower_hist"]) > 6 and g["lower_hist"][-6] - eef[2] < 0.003
             if abs(bottom - (clear + 0.02)) < 0.008 or self.t_phase > 40 or stalled:
                 self._set("release")
-            return move(ctx, target, g["axis"], CLOSE)
+            return move(ctx, target, g["axis"], CLOSE, free_tilt=True)
         if self.phase == "release":
             if self.t_phase >= 10:
                 self._set("retreat")
