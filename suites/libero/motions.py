@@ -276,15 +276,20 @@ class PickPlace(Skill):
             radius = 0.5 * min(extent[0], extent[1]) - 0.012
             rim = np.array([(llo[0] + lhi[0]) / 2, (llo[1] + lhi[1]) / 2, lhi[2] - 0.015])
             choice = None
+            tilted = body[2, 2] < 0.995
+            base = current
+            if tilted:  # fingers along the tilt's hinge: there the wall stands upright between them
+                hinge = np.cross(UP, body[:, 2])
+                base = flat(hinge) if hinge @ current >= 0 else -flat(hinge)
             for n in range(4 if not inside else 1):  # skip grasps whose hand would hit an open drawer
                 turn, flip = order[(first + n) % 4]
-                axis = current if not turn else np.array([-current[1], current[0], 0.0])
+                axis = base if not turn else np.array([-base[1], base[0], 0.0])
                 # in the bowl's own frame, so a tilted bowl (e.g. resting on a ramekin) is pinched at its wall
                 u = body.T @ np.array([axis[0], axis[1], 0.0])
                 u[2] = 0.0
                 u /= np.linalg.norm(u) + 1e-9
                 points = {s: np.asarray(o["pos"]) + body @ (rim + s * radius * u) for s in (1.0, -1.0)}
-                if body[2, 2] < 0.995:  # tilted: take the raised side, where the inner finger has room
+                if tilted and turn:  # across the tilt: take the raised side, where the inner finger has room
                     side = flip * (1.0 if points[1.0][2] >= points[-1.0][2] else -1.0)
                 else:
                     side = flip * self._clear_side(p, centre, axis, radius)
@@ -373,9 +378,12 @@ class PickPlace(Skill):
         o = p["objects"][self.obj]
         obj_pos = np.asarray(o["pos"])
         if self.phase == "align":
+            pose = np.concatenate([obj_pos, Rotation.from_quat(o["quat"]).as_matrix()[:, 2]])
+            if g and np.max(np.abs(pose - g["planned_at"])) > 0.01:  # it moved (a bowl sliding off a ramekin)
+                g.clear()
             if not g:
                 point, axis = self._grasp_pose(p, rot)
-                g.update(point=point, axis=axis)
+                g.update(point=point, axis=axis, planned_at=pose)
             above = self._above(g, eef)
             err = np.linalg.norm((above - eef)[:2])
             if err > 0.03:  # on the way: stay above an open drawer in between
