@@ -70,13 +70,14 @@ REPO_ROOT = Path(__file__).resolve().parents[2]
 
 CALVIN_ARTICULATED = ["open_drawer", "close_drawer", "move_slider_left", "move_slider_right", "turn_on_lightbulb",
                       "turn_off_lightbulb", "turn_on_led", "turn_off_led"]
-# ``--preset small``: the run of docs/ablations.md, sized for ~1 hour on one shared CPU core (a config file and
-# --set apply on top). The base recipe is docs/train-demo.yaml, shrunk: hidden 96 (288 MLP), 800 steps, VQ 400.
+# ``--preset small``: the run of docs/ablations.md, sized for one shared CPU core (a config file and --set apply on
+# top). The base recipe is docs/train-demo.yaml, shrunk: hidden 96 (288 MLP), 400 steps x batch 16, VQ 400 steps
+# (800 steps measured 1.5 s/step on the shared core: 4 models would have taken 75 min before any evaluation).
 PRESETS: dict[str, dict[str, Any]] = {
     "small": {
         "train_config": "docs/train-demo.yaml",
         "train": {"hidden_size": 96, "intermediate_size": 288, "layers": 4, "heads": 4, "kv_heads": 2,
-                  "steps": 800, "batch_size": 16, "warmup": 60, "vq_steps": 400, "checkpoint_every": 200,
+                  "steps": 400, "batch_size": 16, "warmup": 40, "vq_steps": 400, "checkpoint_every": 100,
                   "holdout_episodes": 0},
         "seeds": [0],
         "ablations": {"attention": ["causal", "bidirectional", "hybrid"], "visual_cot": ["null", "future_image"],
