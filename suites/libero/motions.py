@@ -26,6 +26,8 @@ DOWN = np.array([0.0, 0.0, -1.0])
 UP = np.array([0.0, 0.0, 1.0])
 TILT = 0.8  # PushHandle: horizontal lean of the fingers per unit down
 ELBOW_LIMIT = -0.0698  # Panda joint 4's upper limit: the elbow straight
+FAR_REACH = 0.70  # an object farther than this (m, horizontally) from the robot's base is at the edge of reach
+WRIST_LIMIT = 2.8973  # Panda joint 7's range is +-this
 ELBOW_MARGIN = 0.35  # joint 4 this close (rad) to its limit: the OSC can stall (see ``move``)
 
 
@@ -62,9 +64,15 @@ def move(ctx, target, axis, grip, max_speed: float = 1.0, pointing=DOWN, gain: f
     return np.concatenate([dpos, drot, [grip]])
 
 
-def same_way(axis: np.ndarray, rot: np.ndarray) -> np.ndarray:
-    """The finger axis is symmetric: of +-axis, the one nearer the hand's current one (the shorter turn)."""
-    return -axis if axis @ rot[:, 1] < 0 else axis
+def same_way(axis: np.ndarray, rot: np.ndarray, q: np.ndarray | None = None) -> np.ndarray:
+    """The finger axis is symmetric: of +-axis, the one nearer the hand's current one (the shorter turn), unless
+    that turn would take joint 7 (the wrist, about the hand's axis) past its range; then the other way round."""
+    axis = -axis if axis @ rot[:, 1] < 0 else axis
+    if q is not None and abs(rot[2, 2] + 1.0) < 0.3:  # hand about pointing down: a yaw by d turns joint 7 by -d
+        d = float(np.arctan2(np.cross(rot[:, 1], axis)[2], rot[:, 1] @ axis))
+        if abs(float(q[6]) - d) > WRIST_LIMIT - 0.25:
+            axis = -axis
+    return axis
 
 
 def yaw_error(rot: np.ndarray, axis: np.ndarray) -> float:
@@ -212,6 +220,7 @@ class PickPlace(Skill):
         self.grasp: dict[str, Any] = {}
 
     def _step(self, ctx):
+        self.q = ctx.q
         if self.phase == "start":
             self.grasp = {}
             if not getattr(self, "made_room", False):
@@ -281,6 +290,17 @@ class PickPlace(Skill):
             if tilted:  # fingers along the tilt's hinge: there the wall stands upright between them
                 hinge = np.cross(UP, body[:, 2])
                 base = flat(hinge) if hinge @ current >= 0 else -flat(hinge)
+            base_xy = np.asarray(p["robot_base"])[:2]
+            if np.linalg.norm(centre[:2] - base_xy) > FAR_REACH:
+                # at the edge of the arm's reach: the rim points nearest the robot first (the far ones may be
+                # out of reach with the hand upright), whatever else would have come first
+                def reach(tf):
+                    ax = base if not tf[0] else np.array([-base[1], base[0], 0.0])
+                    return -abs(float(ax[:2] @ flat(centre - np.asarray(p["robot_base"]))[:2]))
+                order = sorted(order, key=reach)
+                order = [(t, 0) for t, _ in order[::2]]  # 0: the side nearer the robot (below)
+                order = order + [(t, 2) for t, _ in order]  # 2: the side away from other objects
+                first, inside = self.attempts % 4, False
             for n in range(4 if not inside else 1):  # skip grasps whose hand would hit an open drawer
                 turn, flip = order[(first + n) % 4]
                 axis = base if not turn else np.array([-base[1], base[0], 0.0])
@@ -289,7 +309,12 @@ class PickPlace(Skill):
                 u[2] = 0.0
                 u /= np.linalg.norm(u) + 1e-9
                 points = {s: np.asarray(o["pos"]) + body @ (rim + s * radius * u) for s in (1.0, -1.0)}
-                if tilted and turn:  # across the tilt: take the raised side, where the inner finger has room
+                if flip == 0:  # the side nearer the robot
+                    out = flat(centre - np.asarray(p["robot_base"]))
+                    side = -1.0 if (points[1.0] - points[-1.0])[:2] @ out[:2] > 0 else 1.0
+                elif flip == 2:
+                    side = self._clear_side(p, centre, axis, radius)
+                elif tilted and turn:  # across the tilt: take the raised side, where the inner finger has room
                     side = flip * (1.0 if points[1.0][2] >= points[-1.0][2] else -1.0)
                 else:
                     side = flip * self._clear_side(p, centre, axis, radius)
@@ -310,9 +335,7 @@ class PickPlace(Skill):
                 self.grasp["preclose"] = PRECLOSE_STEPS - 1  # open fingertips would hit a neighbour: narrow them
         axis = np.array([axis[0], axis[1], 0.0])
         axis /= np.linalg.norm(axis) + 1e-9
-        if axis @ current < 0:  # the two fingers are symmetric: turn the shorter way
-            axis = -axis
-        return point, axis
+        return point, same_way(axis, rot, getattr(self, "q", None))
 
     def _crowded(self, p, centre, axis, z) -> bool:
         """Does something else stand where a fully open fingertip would come down, beside the object?"""
@@ -403,12 +426,12 @@ class PickPlace(Skill):
                 return self._retry(ctx)
             if np.linalg.norm(g["point"] - eef) < 0.008 or self.t_phase > 40 or stalled:
                 self._set("close")
-            return move(ctx, g["point"], g["axis"], HOLD if g.get("preclose") else OPEN, max_speed=0.6)
+            return move(ctx, g["point"], g["axis"], HOLD if g.get("preclose") else OPEN, max_speed=0.6, free_tilt=True)
         if self.phase == "close":
             if self.t_phase >= 12:
                 g["offset"] = eef - obj_pos  # hand-to-object offset, kept while carrying
                 self._set("lift")
-            return move(ctx, g["point"], g["axis"], CLOSE)
+            return move(ctx, g["point"], g["axis"], CLOSE, free_tilt=True)
         dest, clear = self._destination(p)
         dest = dest + self.offset
         if "lift_z" not in g:
