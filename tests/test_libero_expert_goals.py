@@ -1,5 +1,5 @@
 """The LIBERO expert's goal families, one real short rollout each (physics only): open a drawer, push a plate,
-turn a stove knob, and a two-predicate goal (turn the stove on, then put the moka pot on it)."""
+turn a stove knob, close a microwave's hinged door, and a two-predicate goal (turn the stove on, then put the moka pot on it)."""
 from __future__ import annotations
 
 import importlib.util
@@ -51,7 +51,8 @@ def _rollout(env, spec):
     ("libero_goal", 5, 2, ["PushObject"]),  # push the plate to the front of the stove
     ("libero_goal", 7, 0, ["TurnKnob"]),  # turn on the stove
     ("libero_10", 2, 0, ["TurnKnob", "PickPlace"]),  # turn on the stove and put the moka pot on it
-], ids=["drawer", "push", "knob", "two-step"])
+    ("libero_90", 33, 0, ["PushDoor"]),  # close the microwave (a hinged door)
+], ids=["drawer", "push", "knob", "two-step", "door"])
 def test_expert_goal_family(suite, env, split, task, k, skills):
     spec = _episode(suite, split, task, k)
     res, obs, planned = _rollout(env, spec)

@@ -686,6 +686,78 @@ class TurnKnob(Skill):
         return None
 
 
+class PushDoor(Skill):
+    """Close a hinged door (a microwave's): the hand pointing down, fingers closed and along the door, lowered
+    beside the open door's free half on the side away from the frame, then moved round the hinge with the door
+    (re-aimed at the door's current angle every step) until LIBERO's close check holds; back off."""
+
+    name = "push-door"
+
+    def __init__(self, goal_index, joint: str):
+        super().__init__(goal_index)
+        self.joint = joint
+
+    def _holds(self, p):
+        return joint_state_holds(p["articulations"][self.joint], "close")
+
+    def _frame(self, p):
+        """Door direction (hinge -> free edge, horizontal), push direction (the way the free edge moves as
+        it closes), the door's reach from the hinge, its top, and the hinge."""
+        a = p["articulations"][self.joint]
+        lo, hi = a["box"]
+        anchor = np.asarray(a["anchor"])
+        e = flat((lo + hi) / 2 - anchor)
+        target = np.mean(a["close_ranges"] or [0.0])
+        sign = 1.0 if target > a["qpos"] else -1.0
+        t = flat(sign * np.cross(a["axis"], e))
+        corners = np.array([[x, y] for x in (lo[0], hi[0]) for y in (lo[1], hi[1])]) - anchor[:2]
+        length = float(np.max(corners @ e[:2]))
+        return e, t, length, float(hi[2]), anchor
+
+    def _step(self, ctx):
+        e, t, length, top, anchor = self._frame(ctx.p)
+        along = same_way(e, ctx.rot, ctx.q)
+        z = top - 0.035
+        radius = 0.6 * length
+
+        def behind(gap):  # a point beside the free half of the door, ``gap`` behind its plane along -t
+            q = anchor + e * radius - t * gap
+            return np.array([q[0], q[1], z])
+
+        if self.phase == "start":
+            if self.holds(ctx.p):
+                self._set("done")
+                return None
+            self._set("lift")
+        if self.phase == "lift":  # clear of the door's top before moving over to it
+            if ctx.eef[2] > top + 0.04 or self.t_phase > 30:
+                self._set("align")
+            return move(ctx, np.array([ctx.eef[0], ctx.eef[1], top + 0.07]), ctx.rot[:, 1], CLOSE)
+        if self.phase == "align":
+            above = behind(0.10) + np.array([0, 0, top + 0.06 - z])
+            if (np.linalg.norm((above - ctx.eef)[:2]) < 0.01 and yaw_error(ctx.rot, along) < 0.1) or self.t_phase > 80:
+                self._set("descend")
+            return move(ctx, above, along, CLOSE)
+        if self.phase == "descend":
+            if abs(ctx.eef[2] - z) < 0.008 or self.t_phase > 40:
+                self._set("push")
+            return move(ctx, behind(0.10), along, CLOSE, max_speed=0.6)
+        if self.phase == "push":
+            if self.holds(ctx.p):
+                self.hold_steps = getattr(self, "hold_steps", 0) + 1
+            if getattr(self, "hold_steps", 0) >= 3 or self.t_phase > 120:
+                self._set("retreat")
+            # on the door's arc, pressing a little past the door's plane
+            rel = ctx.eef - anchor
+            r = float(np.hypot(rel[0], rel[1]))
+            target = ctx.eef + t * 0.04 + e * (radius - r) * 0.5
+            target[2] = z
+            return move(ctx, target, along, CLOSE, max_speed=0.6)
+        if self.phase == "retreat":
+            return self._retreat(ctx, grip=CLOSE, direction=(UP - t) / np.sqrt(2))
+        return None
+
+
 class PushObject(Skill):
     """Slide a flat rimmed object (a plate) over the table onto a region: closed fingertips lowered inside it
     near the rim facing the region, then moved towards the region so they press that rim from the inside
