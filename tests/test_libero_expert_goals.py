@@ -1,5 +1,5 @@
 """The LIBERO expert's goal families, one real short rollout each (physics only): open a drawer, push a plate,
-turn a stove knob, close a microwave's hinged door, and a two-predicate goal (turn the stove on, then put the moka pot on it)."""
+turn a stove knob, close and open a microwave's hinged door, and a two-predicate goal (turn the stove on, then put the moka pot on it)."""
 from __future__ import annotations
 
 import importlib.util
@@ -52,7 +52,8 @@ def _rollout(env, spec):
     ("libero_goal", 7, 0, ["TurnKnob"]),  # turn on the stove
     ("libero_10", 2, 0, ["TurnKnob", "PickPlace"]),  # turn on the stove and put the moka pot on it
     ("libero_90", 33, 0, ["PushDoor"]),  # close the microwave (a hinged door)
-], ids=["drawer", "push", "knob", "two-step", "door"])
+    ("libero_90", 35, 0, ["PullDoor"]),  # open the microwave by its handle bar
+], ids=["drawer", "push", "knob", "two-step", "door-close", "door-open"])
 def test_expert_goal_family(suite, env, split, task, k, skills):
     spec = _episode(suite, split, task, k)
     res, obs, planned = _rollout(env, spec)

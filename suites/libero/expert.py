@@ -34,8 +34,13 @@ def plan_for(goal: list[list[str]], p: dict, preclose: bool = False) -> list[M.S
         if kind in ("open", "close") and len(pred) == 2:
             joint = M.joint_of_region(p, pred[1])
             art = p["articulations"].get(joint) if joint else None
-            if art is not None and art["type"] == "hinge" and kind == "close" and not art.get("turnon_ranges"):
-                last.append(M.PushDoor(i, joint))  # a hinged door (microwave): push it round to shut
+            if art is not None and art["type"] == "hinge" and not art.get("turnon_ranges"):  # a door (microwave)
+                if kind == "close":
+                    last.append(M.PushDoor(i, joint))  # push it round to shut
+                elif "out_dir" in art:
+                    first.append(M.PullDoor(i, joint))  # pull it open by its handle bar
+                else:
+                    return None
                 continue
             if art is None or art["type"] != "slide":
                 return None

@@ -758,6 +758,78 @@ class PushDoor(Skill):
         return None
 
 
+class PullDoor(Skill):
+    """Open a hinged door (a microwave's) by its handle bar: the hand pointing down, fingers open along the
+    door, lowered round the vertical bar and closed on it below its upper mount; then carried round the hinge
+    (target: the bar's position a little further open, the fingers turning with the door) until the joint is
+    past LIBERO's open threshold; release and back off."""
+
+    name = "pull-door"
+
+    def __init__(self, goal_index, joint: str):
+        super().__init__(goal_index)
+        self.joint = joint
+
+    def _holds(self, p):
+        return joint_state_holds(p["articulations"][self.joint], "open")
+
+    def _bar(self, p):
+        """Where to pinch the bar (its upper part: lower, the hand would sit on the upper mount), the door's top."""
+        a = p["articulations"][self.joint]
+        bar = np.array(a["handle_pos"], dtype=np.float64)
+        bar[2] += 0.045
+        return bar, float(a["box"][1][2])
+
+    def _step(self, ctx):
+        a = ctx.p["articulations"][self.joint]
+        anchor, axis = np.asarray(a["anchor"]), np.asarray(a["axis"])
+        bar, top = self._bar(ctx.p)
+        radial = flat(bar - anchor)
+        along = same_way(radial, ctx.rot, ctx.q)
+        sign = -1.0 if np.mean(a["open_ranges"]) < a["qpos"] else 1.0
+        if self.phase == "start":
+            if self.holds(ctx.p):
+                self._set("done")
+                return None
+            self._set("lift")
+        if self.phase == "lift":
+            if ctx.eef[2] > top + 0.04 or self.t_phase > 30:
+                self._set("align")
+            return move(ctx, np.array([ctx.eef[0], ctx.eef[1], top + 0.07]), ctx.rot[:, 1], OPEN)
+        if self.phase == "align":
+            above = np.array([bar[0], bar[1], top + 0.06])
+            if (np.linalg.norm((above - ctx.eef)[:2]) < 0.008 and yaw_error(ctx.rot, along) < 0.06) or self.t_phase > 80:
+                self._set("descend")
+            return move(ctx, above, along, OPEN)
+        if self.phase == "descend":
+            if np.linalg.norm(bar - ctx.eef) < 0.008 or self.t_phase > 40:
+                self._set("close")
+            return move(ctx, bar, along, OPEN, max_speed=0.5)
+        if self.phase == "close":
+            if self.t_phase >= 10:
+                self._set("pull")
+            return move(ctx, bar, along, CLOSE)
+        if self.phase == "pull":
+            q = a["qpos"]
+            edge = max(a["open_ranges"]) if sign < 0 else min(a["open_ranges"])
+            if sign * (q - edge) > 0.15 or self.t_phase > 150:  # well past the threshold: it stays open
+                self._set("release")
+            elif ctx.finger_gap < CLOSED_ON_NOTHING:  # lost the bar
+                self.attempts += 1
+                self._set("release")
+            # the bar's place a little further round the hinge; the fingers turn with the door
+            turn = Rotation.from_rotvec(axis * sign * 0.25)
+            target = anchor + turn.apply(bar - anchor)
+            return move(ctx, target, turn.apply(along), CLOSE, max_speed=0.6, free_tilt=True)
+        if self.phase == "release":
+            if self.t_phase >= 6:
+                self._set("retreat")
+            return move(ctx, ctx.eef, along, OPEN)
+        if self.phase == "retreat":
+            return self._retreat(ctx, grip=OPEN)
+        return None
+
+
 class PushObject(Skill):
     """Slide a flat rimmed object (a plate) over the table onto a region: closed fingertips lowered inside it
     near the rim facing the region, then moved towards the region so they press that rim from the inside

@@ -81,6 +81,16 @@ def articulation(env, joint: str, owner: str) -> dict[str, Any]:
             reach = np.max(gb @ u, axis=1)
             pick = reach >= reach.max() - 0.008
             entry["open_dir"] = u
+        elif entry["type"] == "hinge" and not entry["turnon_ranges"] and entry["open_ranges"] and owner in env.obj_body_id:
+            # a door: its handle sticks out furthest from the owner's body (front of a microwave)
+            n = (gb[:, 0] + gb[:, 1]).mean(0) / 2 - d.xpos[env.obj_body_id[owner]]
+            n = np.array([n[0], n[1], 0.0]) / (np.linalg.norm(n[:2]) + 1e-9)
+            reach = np.max(gb @ n, axis=1)
+            pick = reach >= reach.max() - 0.008
+            entry["out_dir"] = n
+            # the handle bar's centre: of the door's geoms, the one farthest from the hinge line (any angle)
+            r = np.linalg.norm((d.geom_xpos[geoms] - entry["anchor"])[:, :2], axis=1)
+            entry["handle_pos"] = np.array(d.geom_xpos[geoms[int(np.argmax(r))]])
         else:  # a knob: its highest part
             pick = gb[:, 1, 2] >= gb[:, 1, 2].max() - 0.012
         entry["handle"] = np.stack([gb[pick, 0].min(0), gb[pick, 1].max(0)])
