@@ -5,14 +5,16 @@ It reads object, fixture, region and joint state from ``Observation.privileged``
 check evaluates) into an ordered list of skills from ``motions.py``, one per predicate:
 
 * ``open`` / ``close`` of a drawer region -> ``PullHandle`` / ``PushHandle`` on the region's slide joint;
+* ``open`` / ``close`` of a hinged door (a microwave) -> ``PullDoor`` (by its handle bar) / ``PushDoor``;
 * ``turnon`` / ``turnoff`` of a stove -> ``TurnKnob`` on its knob joint;
 * ``on`` / ``in`` -> ``PickPlace``; ``on(x, region)`` of a table region for a flat object too wide to
   grasp (a plate) -> ``PushObject``; ``in(x, drawer_region)`` with the drawer shut first opens it.
 
 Order: switch and open first, then the placements, then the closings (put the bowl in the drawer, then
 shut it). Each skill runs until its own predicate holds (``privileged["goal_holds"]``) or it gives up; a
-later skill never undoes an earlier one on purpose. Goals it has no skill for (e.g. a microwave door) are
-refused at the first ``act`` with ``on_unsupported="error"``, or held still with ``"hold"``.
+later skill never undoes an earlier one on purpose. Goals it has no skill for are
+refused at the first ``act`` with ``on_unsupported="error"``, or held still with ``"hold"``: ``in`` a
+microwave (the object would have to go in sideways through the door's opening, under its top) is refused.
 """
 from __future__ import annotations
 
@@ -59,6 +61,10 @@ def plan_for(goal: list[list[str]], p: dict, preclose: bool = False) -> list[M.S
             o = p["objects"][obj]
             ext = o["local_aabb"][1] - o["local_aabb"][0]
             site = p["sites"].get(dest)
+            if kind == "in" and site is not None and any(
+                    a["owner"] == site.get("parent") and a["type"] == "hinge" and not a.get("turnon_ranges")
+                    for a in p["articulations"].values()):
+                return None  # into a microwave: through its front opening, which the hand from above does not fit
             if kind == "on" and site is not None and not site.get("parent") and ext[2] < FLAT \
                     and min(ext[0], ext[1]) > M.MAX_OPENING:
                 middle.append(M.PushObject(i, obj, dest))

@@ -5,7 +5,7 @@ machine (``phase``) over privileged state: ``PickPlace`` (On / In: align, descen
 release), ``PullHandle`` (Open a drawer: grasp its handle with the hand level, pull along the slide),
 ``PushHandle`` (Close a drawer: push its handle home), ``TurnKnob`` (Turnon / Turnoff a stove: pinch the
 knob's bar and turn the wrist), ``PushObject`` (On a table region the object can slide to, e.g. "push the
-plate"). ``step`` returns the next action, or None once the skill has finished (its predicate holds and the
+plate"), ``PushDoor`` / ``PullDoor`` (Close / Open a hinged door: a microwave's). ``step`` returns the next action, or None once the skill has finished (its predicate holds and the
 hand is clear, or it gave up). Every skill keeps its state on itself; the expert builds new ones per episode.
 """
 from __future__ import annotations
