@@ -406,13 +406,14 @@ class PickPlace(Skill):
                 g.clear()
             if not g:
                 point, axis = self._grasp_pose(p, rot)
-                g.update(point=point, axis=axis, planned_at=pose)
+                g.update(point=point, axis=axis, planned_at=pose, age=0)
+            g["age"] += 1  # steps since the plan: a dropped object is still falling for a few
             above = self._above(g, eef)
             err = np.linalg.norm((above - eef)[:2])
             if err > 0.03:  # on the way: stay above an open drawer in between
                 above = above.copy()
                 above[2] = max(above[2], travel_height(p, eef, above))
-            if (err < 0.01 and yaw_error(rot, g["axis"]) < 0.08) or self.t_phase > 80:
+            if (err < 0.01 and yaw_error(rot, g["axis"]) < 0.08 and g["age"] > 4) or self.t_phase > 80:
                 self._set("preclose" if g.get("preclose") else "descend")
             return move(ctx, above, g["axis"], OPEN)
         if self.phase == "preclose":
