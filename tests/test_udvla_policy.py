@@ -134,3 +134,36 @@ def test_released_layout_checkpoint_through_the_policy(tmp_path):
         (tmp_path / "ck" / f).unlink()
     with pytest.raises(VlaBenchError, match="tiktoken"):
         make_policy("udvla", checkpoint=str(tmp_path / "ck"), fast_tokenizer="fast-plus", vq=str(tmp_path / "vq"))
+
+
+def test_on_decode_failure_hold_stops_the_arm_only_for_fallback_chunks(monkeypatch):
+    obs = _obs(np.random.default_rng(2))
+    released = make_policy("udvla", steps=4)
+    hold = make_policy("udvla", steps=4, on_decode_failure="hold")
+    for p in (released, hold):
+        p.reset(_episode(), CALVIN_SPEC)
+    chunk = np.tile(np.linspace(-0.5, 0.5, 7), (10, 1))
+    chunk[:, 6] = 0.9
+
+    def good(self, tokens, *a, **k):  # a clean decode
+        self.last_decode_ok, self.last_decode_fallback = True, False
+        return chunk.copy()
+
+    def broken(self, tokens, *a, **k):  # what the released decode does with an undecodable string
+        self.last_decode_ok, self.last_decode_fallback = False, True
+        return np.zeros((10, 7))
+
+    fast_cls = type(hold.fast)
+    monkeypatch.setattr(fast_cls, "decode", good)
+    before = hold.act(obs)  # the model's own decode: both options give the same chunk
+    assert np.array_equal(before, released.act(obs)) and not hold.last_info["fast_fallback"]
+    monkeypatch.setattr(fast_cls, "decode", broken)
+    held, moved = hold.act(obs), released.act(obs)
+    assert hold.last_info["fast_fallback"] and released.last_info["fast_fallback"]
+    # hold: no arm motion, the last executed gripper command kept
+    assert np.abs(held[:, :6]).max() == 0.0 and (held[:, 6] == before[-1, 6]).all()
+    # released: the zero chunk unnormalised (the midpoint of q01/q99), as the released decode executes it
+    assert np.allclose(moved[:, :6], released.normalizer.unnormalize(np.zeros((10, 7)))[:, :6])
+    assert np.abs(moved[:, :6] - held[:, :6]).max() > 0
+    with pytest.raises(VlaBenchError, match="on_decode_failure"):
+        make_policy("udvla", on_decode_failure="skip")

@@ -98,7 +98,8 @@ class FastTokenizer:
         UD-VLA behaviour: coefficients truncated to T*D or right-padded with 0. ``strict`` (a harness
         guard, not in the released code) returns zeros when a decoded character is U+FFFD (invalid UTF-8)
         instead of turning it into a huge coefficient. Ids >= vocab are dropped, as BPE decode does.
-        ``last_decode_ok`` tells whether the tokens decoded cleanly.
+        ``last_decode_ok`` tells whether the tokens decoded cleanly; ``last_decode_fallback`` whether the zero
+        chunk was returned instead of the tokens' own (a length mismatch is padded or truncated, not a fallback).
         """
         T = time_horizon or self.params.time_horizon
         D = action_dim or self.params.action_dim
@@ -106,13 +107,14 @@ class FastTokenizer:
             raise VlaBenchError("FAST decode needs time_horizon and action_dim (pass them or save them in params)")
         ids = [int(t) for t in tokens if 0 <= int(t) < self.vocab_size]
         self.last_decode_ok = len(ids) == len(tokens)
+        self.last_decode_fallback = False
         try:
             text = self.bpe.decode(ids)
             if self.clean_up_spaces:
                 text = _clean_up_spaces(text)
             points = np.array([ord(c) for c in text], dtype=np.int64)
             if strict and (points == REPLACEMENT_CHAR).any():
-                self.last_decode_ok = False
+                self.last_decode_ok, self.last_decode_fallback = False, True
                 return np.zeros((T, D))
             coeff = points + self.params.min_token
             n = T * D
@@ -121,7 +123,7 @@ class FastTokenizer:
             coeff = coeff[:n] if coeff.size >= n else np.concatenate([coeff, np.zeros(n - coeff.size, np.int64)])
             return idct(coeff.reshape(T, D) / self.params.scale, axis=0, norm="ortho")
         except Exception:  # the released decode turns any failure into a zero chunk
-            self.last_decode_ok = False
+            self.last_decode_ok, self.last_decode_fallback = False, True
             return np.zeros((T, D))
 
     # ---- fit / save / load

@@ -49,11 +49,17 @@ class UDVLAPolicy(BasePolicy):
                  kv_cache: bool | None = None, temperature: float = 1.0, suite: str | None = None,
                  image_keys: list[str] | None = None, fast_tokenizer: str | None = None,
                  normalizer: str | None = None, vq: str | None = None, tokenizer: str | None = None,
-                 chunk: int | None = None, action_len: int | None = None, rotation: str = "maniskill3") -> None:
+                 chunk: int | None = None, action_len: int | None = None, rotation: str = "maniskill3",
+                 on_decode_failure: str = "released") -> None:
         if decoder not in DECODERS:
             raise VlaBenchError(f"udvla: unknown decoder {decoder!r}; choose one of {', '.join(DECODERS)}")
         if str(device).startswith("cuda") and not torch.cuda.is_available():
             raise VlaBenchError(f"udvla: device={device!r} but torch sees no CUDA device")
+        if on_decode_failure not in ("released", "hold"):
+            raise VlaBenchError(f"udvla: on_decode_failure must be 'released' (the zero chunk, unnormalised) or "
+                                f"'hold' (no motion, gripper unchanged), got {on_decode_failure!r}")
+        # "hold" is a diagnostic: what the model's own decodes achieve, without the fallback chunk's motion
+        self.on_decode_failure, self._last_gripper = on_decode_failure, None
         self.decoder, self.seed, self.device, self.temperature = decoder, int(seed), device, float(temperature)
         self.dtype = _dtype(dtype)
         self._suite_opt = suite
@@ -214,6 +220,7 @@ class UDVLAPolicy(BasePolicy):
     # ---- policy API
     def reset(self, episode: EpisodeSpec, action_spec: ActionSpec) -> None:
         super().reset(episode, action_spec)
+        self._last_gripper = None
         if self._suite_opt is None:  # the suite of the episode decides
             episode_suite = getattr(episode, "suite", None)
             s = settings_for(episode_suite) if episode_suite else self.settings
@@ -306,8 +313,16 @@ class UDVLAPolicy(BasePolicy):
             if threshold is None:
                 threshold = 0.5 * (self.normalizer.q01[gi] + self.normalizer.q99[gi])
             actions[:, gi] = np.where(actions[:, gi] > threshold, 1.0, -1.0)
-        info = {"fast_tokens": len(tokens), "fast_ok": ok, "positions": res.positions, "forwards": res.forwards,
-                "seconds": res.seconds}
+        fallback = bool(getattr(self.fast, "last_decode_fallback", False))
+        if fallback and self.on_decode_failure == "hold" and spec.mode == "relative":
+            held = np.zeros_like(actions)
+            if gi is not None:  # the last executed gripper command (the fallback's own in an episode's first call)
+                held[:, gi] = actions[0, gi] if self._last_gripper is None else self._last_gripper
+            actions = held
+        if gi is not None:
+            self._last_gripper = float(actions[-1, gi])
+        info = {"fast_tokens": len(tokens), "fast_ok": ok, "fast_fallback": fallback, "positions": res.positions,
+                "forwards": res.forwards, "seconds": res.seconds}
         return actions.astype(np.float64), info
 
     def act(self, obs: Observation) -> np.ndarray:
