@@ -275,7 +275,15 @@ class PickPlace(Skill):
         current = rot[:, 1]
         centre = (lo + hi) / 2
         height = hi[2] - lo[2]
-        if min(extent[0], extent[1]) > MAX_OPENING and extent[2] < 1.4 * min(extent[0], extent[1]):
+        if "handle" in o:  # a long handle (a frying pan): pinch it across, at its middle
+            h = o["handle"]
+            out = flat(h["pos"] - np.asarray(o["pos"]))
+            axis = np.cross(UP, out)
+            point = np.array([h["pos"][0], h["pos"][1], h["box"][1][2] - 0.012]) - out * 0.05  # nearer the pan
+            self.grasp["pivots"] = True  # held by the handle, the pan tips about the fingers: not a lost grasp
+            if self._crowded(p, point, axis, float(point[2])):
+                self.grasp["preclose"] = PRECLOSE_STEPS  # a neighbour beside the handle: narrower fingers
+        elif min(extent[0], extent[1]) > MAX_OPENING and extent[2] < 1.4 * min(extent[0], extent[1]):
             # wide and round (bowls, mugs): pinch the rim; a tall one (a moka pot) is taken across its body
             # retries try the wall a quarter turn round, then the opposite sides (walls of a drawer, ...)
             inside = any(_within(lo, centre, f) for f in p["objects"].values())
@@ -480,7 +488,7 @@ class PickPlace(Skill):
 
     def _holding(self, p, eef, finger_gap) -> bool:
         drift = np.linalg.norm(eef - np.asarray(p["objects"][self.obj]["pos"]) - self.grasp["offset"])
-        return bool(drift < 0.03 and finger_gap > CLOSED_ON_NOTHING)
+        return bool(drift < (0.10 if self.grasp.get("pivots") else 0.03) and finger_gap > CLOSED_ON_NOTHING)
 
     def _retry(self, ctx) -> np.ndarray:
         self.attempts += 1

@@ -114,6 +114,16 @@ def privileged_state(env) -> dict[str, Any]:
             "aabb": aabb,
             "local_aabb": local_aabb,
         }
+        if not fixture:
+            # a long handle (a frying pan's): a narrow geom far out from the body's origin
+            m, d = model._model, sim.data._data
+            geoms = _subtree_geoms(m, body_id)
+            if len(geoms):
+                r = np.linalg.norm((d.geom_xpos[geoms] - d.xpos[body_id])[:, :2], axis=1)
+                g = int(geoms[int(np.argmax(r))])
+                gb = _geom_box(m, d, g)
+                if r.max() > 0.12 and np.min(gb[1, :2] - gb[0, :2]) < 0.05:
+                    entry["handle"] = {"pos": np.array(d.geom_xpos[g]), "box": gb}
         joints = {}
         for j in getattr(obj, "joints", []) or []:
             try:
