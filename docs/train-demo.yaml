@@ -12,7 +12,7 @@ layers: 4
 heads: 4
 kv_heads: 2
 intermediate_size: 384
-steps: 3000
+steps: 2500
 batch_size: 16
 lr: 0.001
 warmup: 100
