@@ -162,6 +162,8 @@ def test_config_errors(tmp_path, toy_data, capsys):
         _cfg(toy_data, tmp_path, train={"stepz": 3})
     with pytest.raises(VlaBenchError, match="the variants set"):
         _cfg(toy_data, tmp_path, train={"mask_rule": "causal"})
+    with pytest.raises(VlaBenchError, match="unknown baseline"):
+        _cfg(toy_data, tmp_path, baselines=["oracle"])
     with pytest.raises(VlaBenchError, match="unknown eval field"):
         AblateConfig.from_dict({"dataset": str(toy_data), "eval": {"episodez": 1}})
     y = tmp_path / "a.yaml"
@@ -195,8 +197,10 @@ def test_ablate_end_to_end_and_resume(tmp_path, toy_data):
                      "actions_only": "token_level"}
     for ablation, variants in cfg.ablations.items():
         rep = json.loads((out / f"{ablation}.json").read_text())
-        rows = rep["rows"]
+        rows = [r for r in rep["rows"] if not r.get("baseline")]
         assert [r["variant"] for r in rows] == variants  # one row per variant (one seed)
+        (base,) = [r for r in rep["rows"] if r.get("baseline")]  # the constant-chunk baseline, same episodes
+        assert base["variant"] == "baseline:midpoint" and base["n"] == n_eps and base["errors"] == 0
         for r in rows:
             assert r["n"] == n_eps and not r.get("pending") and r["errors"] == 0, r
             assert 0.0 <= r["ci95"][0] <= r["ci95"][1] <= 1.0
@@ -210,7 +214,7 @@ def test_ablate_end_to_end_and_resume(tmp_path, toy_data):
             if r.get("paper_row"):
                 assert r["paper_avg_len"] > 4
         k = len(variants)
-        assert len(rep["paired"]) == k * (k - 1) // 2
+        assert len(rep["paired"]) == k * (k - 1) // 2 + k  # every pair of variants, and the baseline vs each
         for p in rep["paired"]:
             assert p["n"] == n_eps and 0 <= p["p_value"] <= 1 and "error" not in p
             assert p["b"] == rep["paper_choice"] or rep["paper_choice"] not in (p["a"], p["b"])
@@ -280,6 +284,7 @@ def test_ablate_calvin_cell(tmp_path):
              "fast_vocab": 128, "steps": 3}
     cfg = AblateConfig.from_dict({
         "dataset": str(data), "out": str(tmp_path / "ab"), "train": small, "ablations": {"attention": ["bidirectional"]},
+        "baselines": [],
         "eval": {"suite": "calvin", "split": "D_D", "suite_args": {"chain_length": 1}, "tasks": ["open_drawer"],
                  "episodes_per_task": 1, "workers": 0, "steps": 2}, "speed_calls": 1})
     Ablation(cfg, log=lambda m: None).run()

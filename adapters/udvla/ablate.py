@@ -62,6 +62,8 @@ DEFAULT_VARIANTS = {"attention": ["causal", "bidirectional", "hybrid"], "visual_
 # the paper's own choice in each ablation: every other variant is compared with it (B = this, A = the other)
 PAPER_CHOICE = {"attention": "hybrid", "visual_cot": "future_image", "decoding": "jd3p"}
 # the paper's ordering, worst to best (avg. len. on CALVIN ABCD->D)
+# baselines evaluated on the same episodes and added to every table (A in a pair with each variant)
+BASELINES = {"midpoint": "vla_bench.adapters.udvla.train_report:MidpointPolicy"}  # the chunk of an invalid FAST decode
 REFERENCE_FILES = {"attention": "ablation_attention.csv", "visual_cot": "ablation_visual_cot.csv"}
 # the same numbers (CALVIN ABCD->D avg. len.), used when results/reference/ is not beside the package
 PAPER_AVG_LEN = {"attention": {"Causal": 4.04, "Bidirectional": 4.32, "Hybrid": 4.64},
@@ -119,6 +121,7 @@ class AblateConfig:
     ablations: dict[str, list[str]] = field(default_factory=lambda: {k: list(v) for k, v in DEFAULT_VARIANTS.items()})
     eval: EvalSelection = field(default_factory=EvalSelection)
     speed_calls: int = 6               # decoding calls timed per cell (same dataset observations for every cell)
+    baselines: list[str] = field(default_factory=lambda: ["midpoint"])  # see BASELINES ([] for none)
     threads: int = 1                   # torch / OpenMP threads for training, evaluation workers and timing
 
     @classmethod
@@ -184,6 +187,10 @@ class AblateConfig:
             from vla_bench.registry import parse_options
 
             ev["suite_args"] = parse_options([x for x in ev["suite_args"].split(",") if x], "eval.suite_args")
+        if isinstance(data.get("baselines"), str):
+            data["baselines"] = [b for b in data["baselines"].split(",") if b]
+        if data.get("baselines") is None and "baselines" in data:
+            data["baselines"] = []
         if isinstance(data.get("seeds"), (int, str)):
             data["seeds"] = [s for s in str(data["seeds"]).split(",") if s]
         if "seeds" in data:
@@ -228,6 +235,9 @@ class AblateConfig:
                                         f"{', '.join(ABLATIONS[a])}")
             if len(set(variants)) != len(variants):
                 raise VlaBenchError(f"ablate: ablation {a!r} lists a variant twice")
+        bad = [b for b in self.baselines if b not in BASELINES]
+        if bad:
+            raise VlaBenchError(f"ablate: unknown baseline {bad[0]!r}; choose from {', '.join(BASELINES)}")
         fixed = sorted(set(self.train) & {"mask_rule", "visual_cot"})
         if fixed:
             raise VlaBenchError(f"ablate: train sets {', '.join(fixed)}, which the variants set; leave them out")
@@ -396,6 +406,24 @@ class Ablation:
         self.log(f"eval {cell.run_name}: done in {time.time() - t0:.0f}s")
         return run
 
+    def evaluate_baseline(self, name: str, seed: int, model_dir: Path) -> Path:
+        """A baseline policy on the same episodes (``midpoint`` reads the bundle's normaliser, shared by every
+        model of the run)."""
+        from vla_bench.runner import EvalConfig, evaluate
+
+        ev = self.cfg.eval
+        run = self.out / "runs" / f"{name}-s{seed}"
+        expected = self._expected_episodes()
+        if run.exists() and expected is not None and _finished(run) >= expected:
+            return run
+        self.log(f"eval {run.name}: baseline {BASELINES[name]}")
+        evaluate(EvalConfig(suite=ev.suite, split=ev.split, policy=BASELINES[name], suite_options=dict(ev.suite_args),
+                            policy_options={"checkpoint": str(model_dir)}, episodes=ev.episodes,
+                            episodes_per_task=ev.episodes_per_task, tasks=ev.tasks, workers=ev.workers,
+                            run_name=run.name, results_dir=str(self.out / "runs"), episode_timeout=ev.episode_timeout,
+                            progress=self.progress, label=f"baseline-{name}"))
+        return run
+
     def _expected_episodes(self) -> int | None:
         if getattr(self, "_n_expected", None) is None:
             try:
@@ -469,11 +497,14 @@ class Ablation:
         cells = plan(cfg)
         self.log(f"ablate: {len(cells)} cells ({len({(c.model, c.seed) for c in cells})} models) into {self.out}")
         written: list[Path] = []
-        for cell in cells:
+        for i, cell in enumerate(cells):
             d = self.train_model(cell)
             run = self.evaluate_cell(cell, d)
             sp = self.speed(cell, d)
             self.cells_done[cell] = {"run": run, "model_dir": d, "speed": sp}
+            if i + 1 == len(cells) or cells[i + 1].seed != cell.seed:  # the seed's last cell: its baselines
+                for b in cfg.baselines:
+                    self.evaluate_baseline(b, cell.seed, d)
             written = self.write_reports()
         return written
 
@@ -584,6 +615,25 @@ def ablation_report(cfg: AblateConfig, ablation: str, out: Path) -> dict[str, An
             else:
                 row.update({"n": 0, "successes": 0, "rate": None, "ci95": None, "pending": True})
             rows.append(row)
+        for bname in cfg.baselines:
+            run_dir = out / "runs" / f"{bname}-s{seed}"
+            row = {"ablation": ablation, "variant": f"baseline:{bname}", "seed": seed, "model": None,
+                   "decoder": None, "policy": BASELINES[bname], "run": str(run_dir), "baseline": True}
+            if (run_dir / "manifest.json").exists() and (run_dir / "episodes.jsonl").exists():
+                brun = load_runs([run_dir])[0]
+                r = success_rate(brun.results)
+                row.update({"n": r.n, "successes": r.k, "rate": r.value if r.n else None, "ci95": list(r.ci),
+                            "errors": sum(e.error is not None for e in brun.results)})
+                for v in [v for v in variants if v in runs]:
+                    try:
+                        c = compare_runs(brun, runs[v])
+                    except VlaBenchError as exc:
+                        pairs.append({"seed": seed, "a": row["variant"], "b": v, "error": str(exc)})
+                        continue
+                    pairs.append({"seed": seed, "a": row["variant"], "b": v, **_pair(c.success)})
+            else:
+                row.update({"n": 0, "successes": 0, "rate": None, "ci95": None, "pending": True})
+            rows.append(row)
         names = [v for v in variants if v in runs]
         for i, va in enumerate(names):
             for vb in names[i + 1:]:
@@ -593,17 +643,18 @@ def ablation_report(cfg: AblateConfig, ablation: str, out: Path) -> dict[str, An
                 except VlaBenchError as exc:
                     pairs.append({"seed": seed, "a": a, "b": b, "error": str(exc)})
                     continue
-                s = c.success
-                pairs.append({"seed": seed, "a": a, "b": b, "n": s["n"], "a_rate": s["a"]["rate"],
-                              "b_rate": s["b"]["rate"], "diff": s["diff"], "ci95": s["ci"],
-                              "both": s["both"], "a_only": s["a_only"], "b_only": s["b_only"],
-                              "neither": s["neither"], "p_value": s["p_value"], "test": s["test"],
-                              "ci_method": s["ci_method"]})
+                pairs.append({"seed": seed, "a": a, "b": b, **_pair(c.success)})
     return {"ablation": ablation, "paper_choice": choice, "variants": variants, "seeds": cfg.seeds, "rows": rows,
             "paired": pairs, "config": {"dataset": cfg.dataset, "train_config": cfg.train_config, "train": cfg.train,
                                         "eval": dataclasses.asdict(cfg.eval), "speed_calls": cfg.speed_calls,
                                         "threads": cfg.threads},
             "paper_ordering_worst_to_best": [v for v in DEFAULT_VARIANTS[ablation] if v in variants]}
+
+
+def _pair(s: dict[str, Any]) -> dict[str, Any]:
+    return {"n": s["n"], "a_rate": s["a"]["rate"], "b_rate": s["b"]["rate"], "diff": s["diff"], "ci95": s["ci"],
+            "both": s["both"], "a_only": s["a_only"], "b_only": s["b_only"], "neither": s["neither"],
+            "p_value": s["p_value"], "test": s["test"], "ci_method": s["ci_method"]}
 
 
 def _pct(v) -> str:
@@ -634,6 +685,12 @@ def report_markdown(rep: dict[str, Any]) -> str:
     lines += ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
     for r in rep["rows"]:
         sp = r.get("speed") or {}
+        if r.get("baseline"):
+            cells = [r["variant"], str(r["seed"]), f"`{r['policy'].split(':')[-1]}` (constant chunk)", "–",
+                     "pending" if r.get("pending") else f"{_pct(r['rate'])} ({r['successes']}/{r['n']})",
+                     _ci(r.get("ci95")), str(r["n"]), "–", "–", "–"] + (["–"] if a == "decoding" else [])
+            lines.append("| " + " | ".join(cells) + " |")
+            continue
         model = f"{r['model']} ({r.get('trained_mask', '?')}, {'yes' if r.get('trained_visual_cot', True) else 'no'}"
         if r.get("future_offset") is not None and r.get("trained_visual_cot", True):
             model += f", +{r['future_offset']}"
