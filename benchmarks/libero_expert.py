@@ -5,8 +5,9 @@
 Any split (libero_spatial, libero_object, libero_goal, libero_10, libero_90). ``--trace`` prints, per
 episode, the skill phases the expert went through with the step each began (``pull1:approach`` = skill 1 of
 the plan, a PullHandle, in its approach phase), to see where a failed episode lost its time. The figures in
-BENCHMARKS.md come from ``vla-bench eval ... --policy libero-expert --episodes-per-task N --workers 2``
-(same episodes, same physics; the harness adds crash isolation and the report).
+BENCHMARKS.md come from ``vla-bench eval ... --policy libero-expert --episodes-per-task N --workers 1``
+and from this script (same episodes, same physics; the harness adds crash isolation and the report).
+``--json`` writes per-episode records.
 """
 from __future__ import annotations
 
