@@ -167,3 +167,6 @@ def test_on_decode_failure_hold_stops_the_arm_only_for_fallback_chunks(monkeypat
     assert np.abs(moved[:, :6] - held[:, :6]).max() > 0
     with pytest.raises(VlaBenchError, match="on_decode_failure"):
         make_policy("udvla", on_decode_failure="skip")
+    absolute = ActionSpec(dim=7, low=(-1.0,) * 7, high=(1.0,) * 7, gripper_index=6, mode="absolute")
+    with pytest.raises(VlaBenchError, match="relative"):
+        make_policy("udvla", steps=4, on_decode_failure="hold").reset(_episode(), absolute)

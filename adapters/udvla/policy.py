@@ -220,6 +220,9 @@ class UDVLAPolicy(BasePolicy):
     # ---- policy API
     def reset(self, episode: EpisodeSpec, action_spec: ActionSpec) -> None:
         super().reset(episode, action_spec)
+        if self.on_decode_failure == "hold" and action_spec.mode != "relative":
+            raise VlaBenchError("udvla: on_decode_failure=hold needs relative (delta) actions; this suite's are "
+                                f"{action_spec.mode} (a zero action is not 'no motion' there)")
         self._last_gripper = None
         if self._suite_opt is None:  # the suite of the episode decides
             episode_suite = getattr(episode, "suite", None)
@@ -314,7 +317,7 @@ class UDVLAPolicy(BasePolicy):
                 threshold = 0.5 * (self.normalizer.q01[gi] + self.normalizer.q99[gi])
             actions[:, gi] = np.where(actions[:, gi] > threshold, 1.0, -1.0)
         fallback = bool(getattr(self.fast, "last_decode_fallback", False))
-        if fallback and self.on_decode_failure == "hold" and spec.mode == "relative":
+        if fallback and self.on_decode_failure == "hold":
             held = np.zeros_like(actions)
             if gi is not None:  # the last executed gripper command (the fallback's own in an episode's first call)
                 held[:, gi] = actions[0, gi] if self._last_gripper is None else self._last_gripper
@@ -380,6 +383,7 @@ class UDVLAPolicy(BasePolicy):
         preset = next((k for k, v in PRESETS.items() if v is self.settings), self.settings.suite)
         return {**self._options, "resolved": {
             "kind": self.kind, "suite": preset, "variant": self.variant, "mask": self.mask_rule,
-            "kv_cache": self.kv_cache, "visual_cot": self.layout.future_image, "steps": self.steps, "id_steps": [self.image_steps, self.action_steps],
+            "kv_cache": self.kv_cache, "visual_cot": self.layout.future_image, "steps": self.steps,
+            "id_steps": [self.image_steps, self.action_steps],
             "chunk": self.chunk, "dtype": str(self.dtype).replace("torch.", ""), "fast": self.fast_source,
             "tokenizer": self.tokenizer_source, "layout": self.layout.to_dict()}}

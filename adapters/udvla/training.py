@@ -29,16 +29,12 @@ def stage2_sample(layout: TokenLayout, text_ids, current_codes, future_codes, fa
     """[BOS, text][current views][future views][BOA, actions, EOA, MASK...] (spec 1.4). A layout without
     ``future_image`` (or ``future_codes=None``) gives [BOS, text][current views][BOA, actions, EOA, MASK...]."""
     prefix = layout.prefix(text_ids, current_codes)
-    if future_codes is None or not layout.future_image:
-        act = layout.action_window(fast_tokens)
-        ids = torch.tensor(prefix + act)
-        a0 = len(prefix)
-        return Sample(ids, None, (a0, a0 + len(fast_tokens) + 2), token_levels(ids, layout))
-    fut = layout.frame(future_codes)
+    fut = layout.frame(future_codes) if future_codes is not None and layout.future_image else []
     act = layout.action_window(fast_tokens)
     ids = torch.tensor(prefix + fut + act)
     a0 = len(prefix) + len(fut)
-    return Sample(ids, (len(prefix), a0), (a0, a0 + len(fast_tokens) + 2), token_levels(ids, layout))
+    return Sample(ids, (len(prefix), a0) if fut else None, (a0, a0 + len(fast_tokens) + 2),
+                  token_levels(ids, layout))
 
 
 def stage1_sample(layout: TokenLayout, text_ids, frames) -> Sample:
