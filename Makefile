@@ -112,11 +112,25 @@ train-demo: train-demo-record train-demo-train train-demo-eval
 clean:
 	rm -rf $(VENV) *.egg-info .pytest_cache
 
-# The UD-VLA paper's ablations at small scale (docs/ablations.md): `vla-bench ablate --preset small` on the
-# train-demo recording. ABLATE_ARGS adds options, e.g. ABLATE_ARGS='--set seeds=0,1 --set eval.episodes_per_task=2'.
+# The UD-VLA paper's ablations at small scale (docs/ablations.md): `vla-bench ablate --preset medium` on the
+# train-demo recording, one process per seed (one core each) into the same folder, then one run over all seeds
+# that finds everything done and writes the combined tables. ABLATE_PRESET=small is the 1-hour miniature.
+# ABLATE_ARGS adds options, e.g. ABLATE_ARGS='--set eval.episodes_per_task=2'.
 ABLATE_DATA ?= $(TRAIN_DIR)/data
-ABLATE_OUT ?= results/ablate
+ABLATE_OUT ?= results/ablate-medium
+ABLATE_PRESET ?= medium
+ABLATE_SEEDS ?= 0 1
 ABLATE_ARGS ?=
+ABLATE = OMP_NUM_THREADS=1 $(VENV)/bin/vla-bench ablate --preset $(ABLATE_PRESET) --data $(ABLATE_DATA) --out $(ABLATE_OUT)
+comma := ,
+empty :=
+space := $(empty) $(empty)
 ablate: install-all
 	@test -f $(ABLATE_DATA)/meta/info.json || { echo "no dataset at $(ABLATE_DATA): run make train-demo-record first"; exit 1; }
-	OMP_NUM_THREADS=1 $(VENV)/bin/vla-bench ablate --preset small --data $(ABLATE_DATA) --out $(ABLATE_OUT) $(ABLATE_ARGS)
+	@mkdir -p $(ABLATE_OUT)
+	@pids=""; for s in $(ABLATE_SEEDS); do \
+		echo "seed $$s: log in $(ABLATE_OUT)/seed$$s.log"; \
+		$(ABLATE) --set seeds=$$s $(ABLATE_ARGS) > $(ABLATE_OUT)/seed$$s.log 2>&1 & pids="$$pids $$!"; \
+	done; rc=0; for p in $$pids; do wait $$p || rc=1; done; \
+	test $$rc = 0 || { echo "a seed's run failed: see $(ABLATE_OUT)/seed*.log (rerun make ablate to resume)"; exit 1; }
+	$(ABLATE) --set seeds=$(subst $(space),$(comma),$(strip $(ABLATE_SEEDS))) $(ABLATE_ARGS)

@@ -126,6 +126,43 @@ def test_rollout_with_cameras(suite, episodes):
         sim.close()
 
 
+def test_lazy_camera_frames_equal_eager_ones_and_expire(suite, episodes):
+    """Frames are rendered only when read (a chunked policy reads one in k): the images read equal those of an
+    env that renders every step, the physics is the same, and a frame read after the next step is an error."""
+    import copy
+    import pickle
+
+    rng = np.random.default_rng(3)
+    actions = np.clip(rng.normal(0, 0.6, (25, 7)), -1, 1)
+    actions[:, 6] = np.where(np.arange(25) < 12, 1.0, -1.0)
+    eager, lazy = suite.make_env(EnvConfig(depth=True)), suite.make_env(EnvConfig())
+    try:
+        assert eager._lazy is False and lazy._lazy is True
+        oe, ol = eager.reset(episodes[2]), lazy.reset(episodes[2])
+        assert isinstance(oe.images, dict) and not isinstance(ol.images, dict)
+        assert sorted(ol.images) == ["rgb_gripper", "rgb_static"] and len(ol.images) == 2 and bool(ol.images)
+        read = {}
+        for t, a in enumerate(actions):
+            stale = ol
+            oe, ol = eager.step(a).obs, lazy.step(a).obs
+            assert oe.proprio.tolist() == ol.proprio.tolist()
+            assert oe.state["scene_obs"].tolist() == ol.state["scene_obs"].tolist()
+            if t % 10 == 9:  # read one frame in ten, as a chunk of 10 does
+                read[t] = {k: v.copy() for k, v in ol.images.items()}
+                for k, v in oe.images.items():
+                    assert np.array_equal(read[t][k], v), (t, k)
+            if t == 3:
+                with pytest.raises(VlaBenchError, match="after the env stepped"):
+                    stale.images["rgb_static"]
+        assert np.abs(read[9]["rgb_static"].astype(int) - read[19]["rgb_static"]).mean() > 0.1  # frames differ
+        ship = pickle.loads(pickle.dumps(ol.images))  # to a policy service: rendered, a plain dict
+        assert isinstance(ship, dict) and np.array_equal(ship["rgb_gripper"], oe.images["rgb_gripper"])
+        assert np.array_equal(copy.deepcopy(ol.images)["rgb_static"], oe.images["rgb_static"])
+    finally:
+        eager.close()
+        lazy.close()
+
+
 def test_state_only_privileged_channel(state_env, episodes):
     obs = state_env.reset(episodes[0])
     assert obs.images == {} and obs.privileged is not None

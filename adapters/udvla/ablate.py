@@ -75,7 +75,21 @@ CALVIN_ARTICULATED = ["open_drawer", "close_drawer", "move_slider_left", "move_s
 # ``--preset small``: the run of docs/ablations.md, sized for one shared CPU core (a config file and --set apply on
 # top). The base recipe is docs/train-demo.yaml, shrunk: hidden 96 (288 MLP), 400 steps x batch 16, VQ 400 steps
 # (800 steps measured 1.5 s/step on the shared core: 4 models would have taken 75 min before any evaluation).
+# ``--preset medium``: the run of benchmarks/ABLATIONS.md sized to the issue's budget (3 h on 2 cores, one process
+# per seed: ``make ablate``): 1500 steps (train-demo's model learned valid FAST by 2500; 400 did not), hidden 96
+# (0.55 s/step on one idle core, 0.72 at hidden 128), 2 seeds, 4 episodes per task (32 per cell).
 PRESETS: dict[str, dict[str, Any]] = {
+    "medium": {
+        "train_config": "docs/train-demo.yaml",
+        "train": {"hidden_size": 96, "intermediate_size": 288, "layers": 4, "heads": 4, "kv_heads": 2,
+                  "steps": 1500, "batch_size": 16, "checkpoint_every": 250, "holdout_episodes": 0},
+        "seeds": [0, 1],
+        "ablations": {"attention": ["causal", "bidirectional", "hybrid"], "visual_cot": ["null", "future_image"],
+                      "decoding": ["ar", "jacobi", "id", "jd3p"]},
+        "eval": {"suite": "calvin", "split": "D_D", "suite_args": {"chain_length": 1}, "tasks": CALVIN_ARTICULATED,
+                 "episodes_per_task": 4, "workers": 1, "steps": 24, "id_steps": [24, 12]},
+        "speed_calls": 6, "threads": 1,
+    },
     "small": {
         "train_config": "docs/train-demo.yaml",
         "train": {"hidden_size": 96, "intermediate_size": 288, "layers": 4, "heads": 4, "kv_heads": 2,
@@ -122,6 +136,9 @@ class AblateConfig:
     eval: EvalSelection = field(default_factory=EvalSelection)
     speed_calls: int = 6               # decoding calls timed per cell (same dataset observations for every cell)
     baselines: list[str] = field(default_factory=lambda: ["midpoint"])  # see BASELINES ([] for none)
+    # the seed of the shared prep (normaliser, FAST, VQ): fixed, so that one process per seed into the same
+    # ``out`` (``--set seeds=1``) prepares, or reuses, the very same tokens
+    prep_seed: int = 0
     threads: int = 1                   # torch / OpenMP threads for training, evaluation workers and timing
 
     @classmethod
@@ -195,7 +212,7 @@ class AblateConfig:
             data["seeds"] = [s for s in str(data["seeds"]).split(",") if s]
         if "seeds" in data:
             data["seeds"] = [_int(s, "seeds") for s in data["seeds"]]
-        for k in ("speed_calls", "threads"):
+        for k in ("speed_calls", "threads", "prep_seed"):
             if k in data:
                 data[k] = _int(data[k], k)
         if isinstance(data.get("ablations"), list):  # just names: their default variants
@@ -348,17 +365,22 @@ class Ablation:
     def shared_prep(self) -> Path:
         from vla_bench.adapters.udvla.train_udvla import prepare
 
+        import fcntl
+
         root = self.out / "shared"
         prep = root / "prep"
-        if not (prep / "done.json").exists():
-            self.log(f"prep: normaliser + FAST + VQ on {self.cfg.dataset} (seed {self.cfg.seeds[0]}), once for all")
-            cfg = self.cfg.base_train_config(seed=self.cfg.seeds[0])
-            if cfg.threads:
-                import torch
+        root.mkdir(parents=True, exist_ok=True)
+        with open(root / "prep.lock", "w") as lock:  # processes for other seeds wait for it, then reuse it
+            fcntl.flock(lock, fcntl.LOCK_EX)
+            if not (prep / "done.json").exists():
+                self.log(f"prep: normaliser + FAST + VQ on {self.cfg.dataset} (seed {self.cfg.prep_seed}), once "
+                         "for all")
+                cfg = self.cfg.base_train_config(seed=self.cfg.prep_seed)
+                if cfg.threads:
+                    import torch
 
-                torch.set_num_threads(cfg.threads)
-            root.mkdir(parents=True, exist_ok=True)
-            prepare(cfg, self.cfg.dataset, root, log=self.log)
+                    torch.set_num_threads(cfg.threads)
+                prepare(cfg, self.cfg.dataset, root, log=self.log)
         return prep
 
     def model_dir(self, cell: Cell) -> Path:
@@ -513,13 +535,20 @@ class Ablation:
         md_all = []
         for a in self.cfg.ablations:
             rep = ablation_report(self.cfg, a, self.out)
-            (self.out / f"{a}.json").write_text(json.dumps(rep, indent=1, default=str))
+            _write(self.out / f"{a}.json", json.dumps(rep, indent=1, default=str))
             md = report_markdown(rep)
-            (self.out / f"{a}.md").write_text(md)
+            _write(self.out / f"{a}.md", md)
             md_all.append(md)
             paths += [self.out / f"{a}.md", self.out / f"{a}.json"]
-        (self.out / "report.md").write_text("\n\n".join(md_all))
+        _write(self.out / "report.md", "\n\n".join(md_all))
         return paths + [self.out / "report.md"]
+
+
+def _write(path: Path, text: str) -> None:
+    """Whole or not at all: a process per seed may write the same report at the same moment."""
+    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
+    tmp.write_text(text)
+    os.replace(tmp, path)
 
 
 def _finished(run: Path) -> int:

@@ -11,7 +11,8 @@ subtask started. On success the chain moves on in place (no reset; fresh start i
 next instruction). It ends at the first subtask that fails within ``max_steps`` (360; ``truncated``) or after
 all 5 (``terminated``, ``success``).
 
-Observation: ``images`` {"rgb_static" 200x200x3, "rgb_gripper" 84x84x3} (only the cameras asked for),
+Observation: ``images`` {"rgb_static" 200x200x3, "rgb_gripper" 84x84x3} (only the cameras asked for; a
+``CameraFrame`` rendered on first read, readable until the next step, unless depth is asked for too),
 ``proprio`` = robot_obs (15), ``state`` {"robot_obs", "scene_obs"}, ``depth`` {"depth_static", ...} when
 asked for. With ``EnvConfig(privileged=True)``, ``obs.privileged`` holds (for scripted experts only):
   robot_obs, scene_obs, info (the full upstream info dict: block poses/velocities/contacts, door, button,
@@ -26,6 +27,8 @@ The env object also exposes ``sim`` (``CalvinSim``: ``tcp_pose()``, ``target_pos
 (the info at the start of the current subtask).
 """
 from __future__ import annotations
+
+from collections.abc import Mapping
 
 import numpy as np
 
@@ -71,6 +74,48 @@ def init_obs(init_state) -> tuple[np.ndarray, np.ndarray]:
                         f"{sorted(init_state)}")
 
 
+class CameraFrame(Mapping):
+    """One step's camera images, rendered on first read.
+
+    CALVIN renders every camera at every one of its 30 Hz steps, but a policy that acts in chunks of k actions
+    reads one frame in k (the runner executes a chunk without looking). Rendering does not touch the physics,
+    so skipping the frames nobody reads changes no result; it is most of an episode's CPU time. A frame can be
+    read only until the env steps again (the world has moved on); reading it later is an error, not a wrong
+    image. Pickling (to a policy service or Ray) and copying render it first."""
+
+    def __init__(self, sim: CalvinSim, cameras: tuple[str, ...], tick: int, env: "CalvinEpisodeEnv"):
+        self._sim, self._cameras, self._tick, self._env = sim, cameras, tick, env
+        self._images: dict[str, np.ndarray] | None = None
+
+    def _load(self) -> dict[str, np.ndarray]:
+        if self._images is None:
+            if self._env._tick != self._tick:
+                raise VlaBenchError("CALVIN observation images were read after the env stepped on; read "
+                                    "obs.images (or keep a copy) before the next step")
+            self._images = {f"rgb_{c}": self._sim.render(c)[0] for c in self._cameras}
+        return self._images
+
+    def __getitem__(self, key: str) -> np.ndarray:
+        if key not in self._names():
+            raise KeyError(key)
+        return self._load()[key]
+
+    def _names(self) -> list[str]:
+        return [f"rgb_{c}" for c in self._cameras]
+
+    def __iter__(self):
+        return iter(self._names())
+
+    def __len__(self) -> int:
+        return len(self._cameras)
+
+    def __reduce__(self):
+        return (dict, (dict(self._load()),))
+
+    def __deepcopy__(self, memo):
+        return {k: v.copy() for k, v in self._load().items()}
+
+
 class CalvinEpisodeEnv:
     def __init__(self, config: EnvConfig = EnvConfig(), scene: str = "D", action_mode: str = "relative",
                  renderer: str = "tiny", fresh_physics: bool = True):
@@ -83,6 +128,9 @@ class CalvinEpisodeEnv:
                              fresh_physics=fresh_physics)
         self.tasks = oracle.load_tasks()
         self.episode: EpisodeSpec | None = None
+        self._tick = 0  # counts resets and steps: a CameraFrame is readable only at its own tick
+        # depth is rendered with the images, so only an image-only observation is rendered lazily
+        self._lazy = bool(self.cameras) and not config.depth
 
     # ------------------------------------------------------------------ episode API
     def reset(self, episode: EpisodeSpec) -> Observation:
@@ -102,7 +150,8 @@ class CalvinEpisodeEnv:
         self.index, self.subtask_step, self.total_steps = 0, 0, 0
         self.results: list[SubtaskResult] = []
         self.done = False
-        obs = self.sim.reset(robot_obs, scene_obs)
+        self._tick += 1
+        obs = self.sim.reset(robot_obs, scene_obs, render=not self._lazy)
         self._info = self.sim.get_info()
         self.start_info = self._info
         return self._observation(obs)
@@ -117,7 +166,8 @@ class CalvinEpisodeEnv:
             self.sim.apply_action(a)
         else:
             self.sim.apply_action((a[:3], a[3:6], a[6]))
-        raw = self.sim.step_physics(render=bool(self.cameras))
+        self._tick += 1
+        raw = self.sim.step_physics(render=bool(self.cameras) and not self._lazy)
         self._info = info = self.sim.get_info()
         self.subtask_step += 1
         self.total_steps += 1
@@ -163,7 +213,8 @@ class CalvinEpisodeEnv:
     # ------------------------------------------------------------------ helpers
     def _observation(self, raw: dict) -> Observation:
         i = min(self.index, len(self.subtasks) - 1)
-        images = {k: v for k, v in raw["rgb_obs"].items()}
+        images = (CameraFrame(self.sim, self.cameras, self._tick, self) if self._lazy
+                  else {k: v for k, v in raw["rgb_obs"].items()})
         depth = dict(raw["depth_obs"]) if self.config.depth else {}
         priv = None
         if self.config.privileged:

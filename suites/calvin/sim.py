@@ -274,7 +274,7 @@ class CalvinSim:
             if not any(p.getContactPoints(bodyA=a, bodyB=b) for i, a in enumerate(uids) for b in uids[i + 1:]):
                 return
 
-    def reset(self, robot_obs=None, scene_obs=None, seed: int = 0) -> dict:
+    def reset(self, robot_obs=None, scene_obs=None, seed: int = 0, render: bool = True) -> dict:
         """Official reset: scene (from scene_obs, else random non-overlapping blocks), robot, 1 physics step.
 
         With ``fresh_physics`` a world that has been stepped is rebuilt first (see the module docstring)."""
@@ -287,7 +287,7 @@ class CalvinSim:
             self._default_scene(np.random.default_rng(seed))
         self._reset_robot(robot_obs)
         self.p.stepSimulation()
-        return self.get_obs()
+        return self.get_obs(render=render)
 
     # ---------------------------------------------------------------- actions (spec §3.6-3.8)
     def step(self, action, render: bool = True) -> dict:
