@@ -11,7 +11,7 @@ check evaluates) into an ordered list of skills from ``motions.py``, one per pre
   grasp (a plate) -> ``PushObject``; ``in(x, drawer_region)`` with the drawer shut first opens it.
 
 Order: switch and open first, then the placements, then the closings (put the bowl in the drawer, then
-shut it). Each skill runs until its own predicate holds (``privileged["goal_holds"]``) or it gives up; a
+shut it); a drawer that nothing goes into is shut first (it may hang over the object to pick). Each skill runs until its own predicate holds (``privileged["goal_holds"]``) or it gives up; a
 later skill never undoes an earlier one on purpose. Goals it has no skill for are
 refused at the first ``act`` with ``on_unsupported="error"``, or held still with ``"hold"``: ``in`` a
 microwave (the object would have to go in sideways through the door's opening, under its top) is refused.
@@ -70,10 +70,13 @@ def plan_for(goal: list[list[str]], p: dict, preclose: bool = False) -> list[M.S
                 middle.append(M.PushObject(i, obj, dest))
                 continue
             joint = M.joint_of_region(p, dest) if site is not None and site.get("joints") else None
-            if kind == "in" and joint and not M.joint_state_holds(p["articulations"][joint], "open") \
-                    and not any(isinstance(s, M.PullHandle) and s.joint == joint for s in first):
+            if kind == "in" and joint and not M.joint_state_holds(p["articulations"][joint], "open"):
                 nudge = M.clear_drawer_sweep(p, joint, obj)  # the drawer would open over the object
-                first.extend(([nudge] if nudge else []) + [M.PullHandle(None, joint)])
+                pull = next((s for s in first if isinstance(s, M.PullHandle) and s.joint == joint), None)
+                if pull is None:
+                    first.extend(([nudge] if nudge else []) + [M.PullHandle(None, joint)])
+                elif nudge:  # an explicit "open the drawer" of the goal: clear its sweep before it runs
+                    first.insert(first.index(pull), nudge)
             middle.append(M.PickPlace(i, obj, dest, kind, preclose=preclose))
         else:
             return None
@@ -92,7 +95,13 @@ def plan_for(goal: list[list[str]], p: dict, preclose: bool = False) -> list[M.S
                 off = [0.0, 0.0]
                 off[k] = (j - (len(group) - 1) / 2) * step
                 s.offset = np.array([off[0], off[1], 0.0])
-    return first + middle + last
+    # a drawer that nothing goes into is shut before the placements, not after them: open, it may hang over
+    # what is to be picked (KITCHEN_SCENE10's bowl stands half under the open top drawer)
+    filled = {M.joint_of_region(p, s.dest) for s in middle
+              if isinstance(s, M.PickPlace) and s.relation == "in" and p["sites"].get(s.dest, {}).get("joints")}
+    early = [s for s in last if isinstance(s, M.PushHandle) and s.joint not in filled]
+    last = [s for s in last if s not in early]
+    return early + first + middle + last
 
 
 class LiberoExpertPolicy(BasePolicy):

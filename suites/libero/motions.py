@@ -245,6 +245,15 @@ class PickPlace(Skill):
         point, axis = self._grasp_pose(p, rot)
         self.grasp = {}
         a = flat(axis)
+        c = (o["aabb"][0] + o["aabb"][1]) / 2
+        inside = any(_within(o["aabb"][0], c, f) for f in p["objects"].values())
+        if not inside and _hand_hits_open_drawer(p, point, axis):
+            # the hand across the box would come down on an open drawer beside it: slide the box away from
+            # the drawer along the finger axis, just far enough
+            for shift in (0.02, 0.03, 0.04, 0.05, 0.06, 0.08):
+                for sign in (1.0, -1.0):
+                    if not _hand_hits_open_drawer(p, point + sign * shift * a, axis):
+                        return Nudge(self.obj, c[:2] + sign * (shift + 0.01) * a[:2])
         b = np.array([-a[1], a[0], 0.0])
         need = 0.0
         for name, other in p["objects"].items():
@@ -261,7 +270,6 @@ class PickPlace(Skill):
                 need = max(need, along.max() + 0.115) if need >= 0 else need
         if need == 0.0 or abs(need) > 0.08:
             return None
-        c = (o["aabb"][0] + o["aabb"][1]) / 2
         return Nudge(self.obj, c[:2] + a[:2] * need)
 
     # geometry
@@ -339,6 +347,9 @@ class PickPlace(Skill):
             point = centre.copy()
             point[2] = max(lo[2] + 0.5 * height, hi[2] - 0.03) if height > 0.05 else lo[2] + 0.6 * height
             width = float(extent[short])
+            if extent[1 - short] < MAX_OPENING - 0.01 and _hand_hits_open_drawer(p, point, axis) \
+                    and not _hand_hits_open_drawer(p, point, body[:, 1 - short]):
+                axis, width = body[:, 1 - short], float(extent[1 - short])  # the hand along an open drawer's front
             if width < 0.05 and self._crowded(p, centre, axis, float(point[2])):
                 self.grasp["preclose"] = PRECLOSE_STEPS - 1  # open fingertips would hit a neighbour: narrow them
         axis = np.array([axis[0], axis[1], 0.0])
@@ -388,6 +399,13 @@ class PickPlace(Skill):
             return pos, float(parent["aabb"][1][2])  # drop in from above the rim
         top = float(pos[2] + site["size"][2])
         return pos, top
+
+    def _drawer_top(self, p) -> float:
+        """Top of the drawer the object goes into (its walls; the object's bottom must pass over them with
+        room for a rim-held bowl that slips a little in the fingers), or -inf."""
+        site = p["sites"].get(self.dest)
+        art = p["articulations"].get(site["joints"][0]) if site and site.get("joints") and self.relation == "in" else None
+        return float(art["box"][1][2]) if art and "box" in art else -np.inf
 
     def _dest_fixture(self, p) -> str | None:
         """The fixture the object goes onto or into (its height is in ``clear`` already)."""
@@ -446,7 +464,8 @@ class PickPlace(Skill):
         if "lift_z" not in g:
             hand_to_bottom = eef[2] - float(o["aabb"][0][2])
             g["lift_z"] = max(clear + 0.06 + hand_to_bottom, g["point"][2] + 0.10,
-                              hand_clear_height(p, eef, dest, g["axis"], exclude=self._dest_fixture(p)))
+                              hand_clear_height(p, eef, dest, g["axis"], exclude=self._dest_fixture(p)),
+                              self._drawer_top(p) + 0.04 + hand_to_bottom)
         lift_z = g["lift_z"]
         if self.phase in ("lift", "carry", "lower") and not self._holding(p, eef, ctx.finger_gap):
             return self._retry(ctx)
@@ -596,7 +615,7 @@ class PushHandle(Skill):
         lo, hi = a["handle"]
         c = (lo + hi) / 2
         outer = max(lo @ u, hi @ u)  # the bar's front face along the opening direction
-        along = same_way(np.array([-u[1], u[0], 0.0]), ctx.rot)  # finger axis across the push: a paddle
+        along = same_way(np.array([-u[1], u[0], 0.0]), ctx.rot, ctx.q)  # finger axis across the push: a paddle
         front = c + u * (outer - c @ u + 0.03)
         front[2] = c[2]
         tilt = DOWN - u * TILT  # fingers lean into the push: the wrist and forearm stay back and high
@@ -980,7 +999,13 @@ def clear_drawer_sweep(p, joint: str, obj: str) -> Nudge | None:
     s = c[:2] @ np.abs(across)
     margin = max(0.045, 0.5 * float(np.abs(across) @ (ohi[:2] - olo[:2])) + 0.012)  # room to lift it out too
     target_s = lo_s - margin if s - lo_s < hi_s - s else hi_s + margin
-    if abs(target_s - s) > 0.10:
-        return None
-    goal = c[:2] + np.abs(across) * (target_s - s)
-    return Nudge(obj, goal)
+    if abs(target_s - s) <= 0.10:
+        return Nudge(obj, c[:2] + np.abs(across) * (target_s - s))
+    # too far to either side (the object stands in front of the drawer's middle): push it straight out along
+    # the opening direction, till its near side is past the open drawer's front
+    corners = np.array([[x, y] for x in (olo[0], ohi[0]) for y in (olo[1], ohi[1])])
+    front = max(float(lo[:2] @ u[:2]), float(hi[:2] @ u[:2])) + travel
+    need = front + 0.015 - float(np.min(corners @ u[:2]))
+    if 0.0 < need <= 0.08:
+        return Nudge(obj, c[:2] + u[:2] * need)
+    return None
