@@ -291,8 +291,10 @@ class PickPlace(Skill):
             self.grasp["pivots"] = True  # held by the handle, the pan tips about the fingers: not a lost grasp
             if self._crowded(p, point, axis, float(point[2])):
                 self.grasp["preclose"] = PRECLOSE_STEPS  # a neighbour beside the handle: narrower fingers
-        elif min(extent[0], extent[1]) > MAX_OPENING and extent[2] < 1.4 * min(extent[0], extent[1]):
+        elif min(extent[0], extent[1]) > MAX_OPENING and (extent[2] < 1.4 * min(extent[0], extent[1])
+                                                          or min(extent[0], extent[1]) > MAX_OPENING + 0.012):
             # wide and round (bowls, mugs): pinch the rim; a tall one (a moka pot) is taken across its body
+            # unless it is too wide for the open fingers (the tall red mug)
             # retries try the wall a quarter turn round, then the opposite sides (walls of a drawer, ...)
             inside = any(_within(lo, centre, f) for f in p["objects"].values())
             # in a drawer: its front and the cabinet block one axis
@@ -339,6 +341,8 @@ class PickPlace(Skill):
                     choice = (axis, points[side])
                     break
             axis, point = choice
+            if extent[2] >= 1.4 * min(extent[0], extent[1]):  # a tall mug held by its rim swings as it goes
+                self.grasp["pivots"] = self.grasp["swings"] = True
             if self.preclose:  # narrow the fingers so the inner one clears the bowl's floor
                 self.grasp["preclose"] = PRECLOSE_STEPS
         else:  # close across the narrower horizontal side of the object's own box
@@ -466,6 +470,8 @@ class PickPlace(Skill):
             g["lift_z"] = max(clear + 0.06 + hand_to_bottom, g["point"][2] + 0.10,
                               hand_clear_height(p, eef, dest, g["axis"], exclude=self._dest_fixture(p)),
                               self._drawer_top(p) + 0.04 + hand_to_bottom)
+            if g.get("swings"):  # its bottom swings below where it hung at the lift: more room, slower carry
+                g["lift_z"] += 0.05
         lift_z = g["lift_z"]
         if self.phase in ("lift", "carry", "lower") and not self._holding(p, eef, ctx.finger_gap):
             return self._retry(ctx)
@@ -481,7 +487,7 @@ class PickPlace(Skill):
         if self.phase == "carry":
             if np.linalg.norm((over - eef)[:2]) < 0.01 or self.t_phase > 80:
                 self._set("lower")
-            return move(ctx, over, g["axis"], CLOSE, free_tilt=True)
+            return move(ctx, over, g["axis"], CLOSE, free_tilt=True, max_speed=0.6 if g.get("swings") else 1.0)
         if self.phase == "lower":
             bottom = float(o["aabb"][0][2])
             release_z = eef[2] - (bottom - (clear + 0.02))
