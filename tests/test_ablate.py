@@ -267,6 +267,22 @@ def test_ablate_end_to_end_and_resume(tmp_path, toy_data):
     Ablation(cfg, log=log.append).run()
     assert stamp() == before and not any(" train " in m or " eval " in m for m in log), log
 
+    # one process per seed (make ablate): seed 1 alone into the same folder reuses the prep of the fixed prep
+    # seed, and a run over both seeds then finds everything done and reports both
+    one = {"attention": ["hybrid"]}
+    log1 = []
+    Ablation(_cfg(toy_data, out, seeds=[1], ablations=one, baselines=[]), log=log1.append).run()
+    assert not any("prep: normaliser" in m for m in log1) and any("train hybrid-s1" in m for m in log1), log1
+    assert (models / "hybrid-s1" / "prep" / "vq.safetensors").read_bytes() in vq
+    w0 = (models / "hybrid-s0" / "model.safetensors").read_bytes()
+    assert (models / "hybrid-s1" / "model.safetensors").read_bytes() != w0  # another seed, another model
+    log2 = []
+    Ablation(_cfg(toy_data, out, seeds=[0, 1], ablations=one, baselines=[]), log=log2.append).run()
+    assert not any(" train " in m or " eval " in m for m in log2), log2
+    rows = json.loads((out / "attention.json").read_text())["rows"]
+    assert sorted((r["variant"], r["seed"]) for r in rows) == [("hybrid", 0), ("hybrid", 1)]
+    assert all(r["n"] == n_eps for r in rows)
+
 
 @pytest.mark.calvin
 @pytest.mark.slow
