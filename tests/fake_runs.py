@@ -16,10 +16,13 @@ SIMPLER_TASKS = ["PutSpoonOnTableClothInScene-v1", "PutCarrotOnPlateInScene-v1",
                  "StackGreenCubeOnYellowCubeBakedTexInScene-v1", "PutEggplantInBasketScene-v1"]
 
 
-def fake_run(root, suite, split, policy, results, fingerprint="fp1", deviations=(), label=None, warnings=()):
+def fake_run(root, suite, split, policy, results, fingerprint="fp1", deviations=(), label=None, warnings=(),
+             constants=None):
     manifest = {"suite": suite, "split": split, "policy": policy, "suite_options": {}, "policy_config": {},
                 "protocol_fingerprint": fingerprint, "deviations": list(deviations), "warnings": list(warnings),
                 "episodes_requested": len(results), "protocol": {"version": f"{suite}-test", "split": split}}
+    if constants:
+        manifest["protocol"]["constants"] = dict(constants)
     if label:
         manifest["label"] = label
     store = RunStore.open(Path(root), manifest)

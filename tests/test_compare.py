@@ -92,6 +92,27 @@ def test_compare_calvin_average_length(tmp_path):
     assert doc["episodes_compared"] == 120 and math.isclose(doc["chain"]["b"] - doc["chain"]["a"], ch["diff"])
 
 
+def test_compare_cut_chains_are_out_of_the_recorded_chain_length(tmp_path):
+    """A run whose protocol cuts every chain (CALVIN chain_length=k) compares Avg. Len. out of k, not out of 5."""
+    rng = np.random.default_rng(4)
+    runs = []
+    for name, p in (("a", 0.5), ("b", 0.8)):
+        res = []
+        for i in range(40):
+            done = next((j for j in range(3) if rng.random() > p), 3)
+            res.append(EpisodeResult(f"seq{i:04d}", i, "t", done == 3, subtasks_completed=done))
+        runs.append(fake_run(tmp_path / name, "calvin", "D_D", name, res, constants={"chain_length": 3},
+                             deviations=("chain_length=3",)))
+    c = compare.compare_paths(*runs)
+    assert c.chain_length == 3 and c.chain["chain_length"] == 3
+    md = compare.to_markdown(c)
+    assert "Avg. Len. (0–3)" in md and "(0–5)" not in md
+    one = [fake_run(tmp_path / f"one{n}", "calvin", "D_D", n, [EpisodeResult("seq0", 0, "t", s, subtasks_completed=int(s))],
+                    constants={"chain_length": 1}) for n, s in (("x", True), ("y", False))]
+    c1 = compare.compare_paths(*one)
+    assert c1.chain_length == 1 and c1.chain is None  # one subtask: Avg. Len. is the success rate
+
+
 def test_refuses_different_protocols_and_disjoint_runs(tmp_path, capsys):
     a = binary_run(tmp_path / "a", [1, 0, 1], deviations=("image_size=128",))
     b = binary_run(tmp_path / "b", [1, 1, 1], fingerprint="other")

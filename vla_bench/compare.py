@@ -182,6 +182,14 @@ def check_comparable(a: Run, b: Run) -> None:
                             "the same way):\n" + "\n".join(lines))
 
 
+def run_chain_length(run: Run) -> int:
+    """The suite layout's chain length, or the shorter one the run's protocol records (a suite option that cuts
+    every chain, e.g. CALVIN's ``chain_length=1``: its Avg. Len. is out of that)."""
+    full = layout_of(run).chain_length
+    own = ((run.manifest.get("protocol") or {}).get("constants") or {}).get("chain_length")
+    return int(own) if isinstance(own, int) and not isinstance(own, bool) and 1 <= own < full else full
+
+
 def compare_runs(a: Run, b: Run) -> Comparison:
     check_comparable(a, b)
     ra = {e.episode_id: e for e in a.results}
@@ -191,7 +199,7 @@ def compare_runs(a: Run, b: Run) -> Comparison:
         raise VlaBenchError(f"refusing to compare: {a.path} ({len(ra)} episodes) and {b.path} ({len(rb)} episodes) "
                             "share no finished episode")
     shared = [(ra[i], rb[i]) for i in ids]
-    L = layout_of(a).chain_length
+    L = run_chain_length(a)
     cmp = Comparison(a, b, shared, len(ra) - len(ids), len(rb) - len(ids), L)
     cmp.success = _success_stats(shared)
     if L > 1:
