@@ -31,11 +31,19 @@ def machine() -> str:
             f"numpy {np.__version__}, pybullet 3.2.7 ({platform.system()} {platform.machine()})")
 
 
-def steps_per_s(env, episode, n: int, rng) -> float:
+def _read(obs) -> None:
+    for img in obs.images.values():  # frames are rendered when read (suites/calvin/env.py CameraFrame)
+        img.shape
+
+
+def steps_per_s(env, episode, n: int, rng, read_every: int = 1) -> float:
+    """Steps/s reading the camera frame every ``read_every`` steps (a policy with chunks of k reads 1 in k)."""
     env.reset(episode)
     t = time.perf_counter()
-    for _ in range(n):
+    for i in range(n):
         res = env.step(rng.uniform(-1, 1, 7))
+        if i % read_every == read_every - 1:
+            _read(res.obs)
         if res.done:
             env.reset(episode)
     return n / (time.perf_counter() - t)
@@ -50,7 +58,9 @@ def seconds_per_sequence(env, episodes, rng) -> tuple[float, float]:
         n = 0
         while True:
             n += 1
-            if env.step(rng.uniform(-1, 1, 7)).done:
+            res = env.step(rng.uniform(-1, 1, 7))
+            _read(res.obs)
+            if res.done:
                 break
         times.append(time.perf_counter() - t)
         steps.append(n)
@@ -95,7 +105,9 @@ def main() -> None:
             cams.sim.render(cam)
         rows.append((f"render {cam} ({args.renderer})", f"{(time.perf_counter() - t) / 10 * 1e3:.1f} ms"))
     rate = steps_per_s(cams, episodes[0], max(10, args.steps // 5), rng)
-    rows.append((f"env steps/s, both cameras ({args.renderer})", f"{rate:.1f}"))
+    rows.append((f"env steps/s, both cameras read every step ({args.renderer})", f"{rate:.1f}"))
+    rate = steps_per_s(cams, episodes[0], max(50, args.steps // 2), rng, read_every=10)
+    rows.append((f"env steps/s, both cameras read 1 step in 10 (chunks of 10; {args.renderer})", f"{rate:.1f}"))
     if args.camera_sequences:
         sec, n = seconds_per_sequence(cams, episodes[:args.camera_sequences], rng)
         rows.append((f"s per sequence, random policy, both cameras ({n:.0f} steps avg)", f"{sec:.1f} s"))
