@@ -404,6 +404,24 @@ class PickPlace(Skill):
         top = float(pos[2] + site["size"][2])
         return pos, top
 
+    def _slot(self, p) -> tuple[np.ndarray, float] | None:
+        """In(obj, a narrow compartment) (a caddy's front slot) for a thin object held across its thin side (a
+        book): (the finger axis turned along the compartment's narrow side, so the object goes in edge first;
+        the compartment's floor height), or None when the object would fit any way round."""
+        site = p["sites"].get(self.dest)
+        o = p["objects"][self.obj]
+        if self.relation != "in" or site is None or site.get("joints") or not site.get("parent") or "handle" in o:
+            return None
+        ext = o["local_aabb"][1] - o["local_aabb"][0]
+        half = np.abs(site["xmat"]) @ site["size"]  # the region's half extents, world axes
+        k = int(np.argmin(half[:2]))
+        if min(ext[0], ext[1]) > MAX_OPENING or 2 * half[k] >= max(ext[0], ext[1]) + 0.01 \
+                or 2 * half[k] < min(ext[0], ext[1]) + 0.01:
+            return None
+        axis = np.zeros(3)
+        axis[k] = 1.0
+        return axis, float(site["pos"][2] - half[2])
+
     def _drawer_top(self, p) -> float:
         """Top of the drawer the object goes into (its walls; the object's bottom must pass over them with
         room for a rim-held bowl that slips a little in the fingers), or -inf."""
@@ -483,11 +501,21 @@ class PickPlace(Skill):
                 self._set("carry")
             return move(ctx, target, g["axis"], CLOSE, free_tilt=True)
         offset = eef - obj_pos  # follow the object as it sits in the hand now
+        if "slot" not in g:
+            g["slot"] = self._slot(p)
+        carry_axis = g["axis"]
+        if g["slot"] is not None:  # turn the object edge-first to the slot on the way, lower it to the floor
+            carry_axis = same_way(g["slot"][0], rot, ctx.q)
+            clear = g["slot"][1]
+            offset = eef - (o["aabb"][0] + o["aabb"][1]) / 2  # its middle over the slot's (a book's origin is off it)
         over = np.array([dest[0] + offset[0], dest[1] + offset[1], lift_z])
         if self.phase == "carry":
-            if np.linalg.norm((over - eef)[:2]) < 0.01 or self.t_phase > 80:
+            # into a slot: turned, and centred within a few mm (the slot leaves 1-2 cm round a book)
+            turned = g["slot"] is None or (yaw_error(rot, carry_axis) < 0.04
+                                           and np.linalg.norm((over - eef)[:2]) < 0.004)
+            if (np.linalg.norm((over - eef)[:2]) < 0.01 and turned) or self.t_phase > 80:
                 self._set("lower")
-            return move(ctx, over, g["axis"], CLOSE, free_tilt=True, max_speed=0.6 if g.get("swings") else 1.0)
+            return move(ctx, over, carry_axis, CLOSE, free_tilt=True, max_speed=0.6 if g.get("swings") else 1.0)
         if self.phase == "lower":
             bottom = float(o["aabb"][0][2])
             release_z = eef[2] - (bottom - (clear + 0.02))
@@ -496,7 +524,7 @@ class PickPlace(Skill):
             stalled = len(g["lower_hist"]) > 6 and g["lower_hist"][-6] - eef[2] < 0.003
             if abs(bottom - (clear + 0.02)) < 0.008 or self.t_phase > 40 or stalled:
                 self._set("release")
-            return move(ctx, target, g["axis"], CLOSE, free_tilt=True)
+            return move(ctx, target, carry_axis, CLOSE, free_tilt=True, max_speed=0.5 if g["slot"] else 1.0)
         if self.phase == "release":
             if self.t_phase >= 10:
                 self._set("retreat")
