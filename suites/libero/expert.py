@@ -80,6 +80,13 @@ def plan_for(goal: list[list[str]], p: dict, preclose: bool = False) -> list[M.S
             middle.append(M.PickPlace(i, obj, dest, kind, preclose=preclose))
         else:
             return None
+    # the base of a stack goes to its place before anything is stacked onto it ("stack the right bowl on the
+    # left bowl and place them in the tray": the left bowl into the tray first)
+    for s in [s for s in middle if isinstance(s, M.PickPlace)]:
+        base = next((t for t in middle if isinstance(t, M.PickPlace) and t.obj == s.dest), None)
+        if base is not None and middle.index(base) > middle.index(s):
+            middle.remove(base)
+            middle.insert(middle.index(s), base)
     # several objects onto one small region (two moka pots on a burner): side by side, not on top of each other
     shared: dict[str, list[M.PickPlace]] = {}
     for s in middle:

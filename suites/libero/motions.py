@@ -337,6 +337,8 @@ class PickPlace(Skill):
                 else:
                     side = flip * self._clear_side(p, centre, axis, radius)
                 choice = choice or (axis, points[side])
+                if flip == 0 and self._tip_gap(p, centre, axis, radius, side, z=points[side][2]) < 0.01 and n < 3:
+                    continue  # the outer fingertip would come down on (into) a neighbour: the next option
                 if not _hand_hits_open_drawer(p, points[side], axis):
                     choice = (axis, points[side])
                     break
@@ -373,17 +375,23 @@ class PickPlace(Skill):
                     return True
         return False
 
+    def _tip_gap(self, p, centre, axis, radius, side, z: float = -np.inf) -> float:
+        """Horizontal distance from the outer fingertip of a rim pinch on ``side`` to everything else (that
+        stands higher than ``z`` less 1 cm, the fingertips' lowest point, when ``z`` is given)."""
+        tip = centre + side * (radius + FINGER_REACH) * axis
+        gap = np.inf
+        for name, o in p["objects"].items():
+            lo, hi = o["aabb"]
+            if name == self.obj or _within(p["objects"][self.obj]["aabb"][0], centre, o) or hi[2] < z - 0.01:
+                continue  # the object itself, or the fixture it sits in (a drawer), or lower than the fingertip
+            gap = min(gap, float(np.linalg.norm(np.maximum(0, np.maximum(lo[:2] - tip[:2], tip[:2] - hi[:2])))))
+        return gap
+
     def _clear_side(self, p, centre, axis, radius) -> float:
         """The side (+1/-1 along the finger axis) whose outer fingertip is farther from everything else."""
         best, best_gap = 1.0, -np.inf
         for side in (1.0, -1.0):
-            tip = centre + side * (radius + FINGER_REACH) * axis
-            gap = np.inf
-            for name, o in p["objects"].items():
-                lo, hi = o["aabb"]
-                if name == self.obj or _within(p["objects"][self.obj]["aabb"][0], centre, o):
-                    continue  # the object itself, or the fixture it sits in (a drawer)
-                gap = min(gap, float(np.linalg.norm(np.maximum(0, np.maximum(lo[:2] - tip[:2], tip[:2] - hi[:2])))))
+            gap = self._tip_gap(p, centre, axis, radius, side)
             if gap > best_gap + 1e-6:
                 best, best_gap = side, gap
         return best
