@@ -211,6 +211,7 @@ def test_ablate_end_to_end_and_resume(tmp_path, toy_data):
             assert r["decode_mask"] == ("causal" if dec in ("ar", "jacobi") else expected_mask[model])
             assert r["decode_visual_cot"] is (model != "actions_only")
             assert r["speed"]["calls_per_s"] > 0 and r["speed"]["calls"] == 2
+            assert r["speed"]["fast_decodes"] == 3 and 0 <= r["speed"]["fast_fallbacks"] <= 3
             if r.get("paper_row"):
                 assert r["paper_avg_len"] > 4
         k = len(variants)
@@ -279,9 +280,13 @@ def test_ablate_end_to_end_and_resume(tmp_path, toy_data):
     log2 = []
     Ablation(_cfg(toy_data, out, seeds=[0, 1], ablations=one, baselines=[]), log=log2.append).run()
     assert not any(" train " in m or " eval " in m for m in log2), log2
-    rows = json.loads((out / "attention.json").read_text())["rows"]
+    rep = json.loads((out / "attention.json").read_text())
+    rows = rep["rows"]
     assert sorted((r["variant"], r["seed"]) for r in rows) == [("hybrid", 0), ("hybrid", 1)]
     assert all(r["n"] == n_eps for r in rows)
+    (pooled,) = rep["pooled"]["rows"]  # both seeds' episodes together
+    assert pooled["n"] == 2 * n_eps and pooled["successes"] == sum(r["successes"] for r in rows)
+    assert "Seeds 0, 1 pooled" in (out / "attention.md").read_text()
 
 
 @pytest.mark.calvin

@@ -100,7 +100,7 @@ def paired_t(x: np.ndarray, y: np.ndarray) -> tuple[float, tuple[float, float], 
     return mean, (mean - half, mean + half), p
 
 
-def _success_stats(pairs: list[tuple[EpisodeResult, EpisodeResult]]) -> dict[str, Any]:
+def paired_success(pairs: list[tuple[EpisodeResult, EpisodeResult]]) -> dict[str, Any]:
     sa = [bool(a.success) for a, _ in pairs]
     sb = [bool(b.success) for _, b in pairs]
     both = sum(x and y for x, y in zip(sa, sb))
@@ -201,7 +201,7 @@ def compare_runs(a: Run, b: Run) -> Comparison:
     shared = [(ra[i], rb[i]) for i in ids]
     L = run_chain_length(a)
     cmp = Comparison(a, b, shared, len(ra) - len(ids), len(rb) - len(ids), L)
-    cmp.success = _success_stats(shared)
+    cmp.success = paired_success(shared)
     if L > 1:
         x = np.array([min(int(p.subtasks_completed), L) for p, _ in shared], float)
         y = np.array([min(int(q.subtasks_completed), L) for _, q in shared], float)
@@ -212,7 +212,7 @@ def compare_runs(a: Run, b: Run) -> Comparison:
     tasks: dict[str, list] = {}
     for pa, pb in shared:
         tasks.setdefault(pa.task, []).append((pa, pb))
-    cmp.per_task = [{"task": t, **_success_stats(ps)} for t, ps in tasks.items()]
+    cmp.per_task = [{"task": t, **paired_success(ps)} for t, ps in tasks.items()]
     return cmp
 
 
@@ -460,7 +460,7 @@ def robustness_row(base: Run, run: Run) -> dict[str, Any]:
                            "protocol_fingerprint": run.manifest.get("protocol_fingerprint"),
                            "errors": sum(e.error is not None for e in run.results), **_rate(run.results)}
     if pairs:
-        st = _success_stats(pairs)  # B = perturbed, A = base: diff = p_pert − p_base
+        st = paired_success(pairs)  # B = perturbed, A = base: diff = p_pert − p_base
         row.update({"pairing": "paired", "episodes_paired": len(pairs),
                     "base_rate_on_pairs": st["a"]["rate"], "rate_on_pairs": st["b"]["rate"],
                     "drop": -st["diff"], "drop_ci": [-st["ci"][1], -st["ci"][0]], "ci_method": "newcombe-paired-95",

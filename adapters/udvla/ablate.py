@@ -88,7 +88,7 @@ PRESETS: dict[str, dict[str, Any]] = {
                       "decoding": ["ar", "jacobi", "id", "jd3p"]},
         "eval": {"suite": "calvin", "split": "D_D", "suite_args": {"chain_length": 1}, "tasks": CALVIN_ARTICULATED,
                  "episodes_per_task": 4, "workers": 1, "steps": 24, "id_steps": [24, 12]},
-        "speed_calls": 6, "threads": 1,
+        "speed_calls": 12, "threads": 1,
     },
     "small": {
         "train_config": "docs/train-demo.yaml",
@@ -494,14 +494,19 @@ class Ablation:
                   ActionSpec(dim=dim, low=(-1.0,) * dim, high=(1.0,) * dim, gripper_index=dim - 1))
         pol.act(obs[0])  # warm-up
         fw = pos = 0
+        fallbacks = int(bool(pol.last_info.get("fast_fallback")))
         t0 = time.perf_counter()
         for o in obs[1:]:
             pol.act(o)
             fw += pol.last_info["forwards"]
             pos += pol.last_info["positions"]
+            fallbacks += int(bool(pol.last_info.get("fast_fallback")))
         dt = time.perf_counter() - t0
         k = max(1, len(obs) - 1)
+        # FAST-valid: of these decodes (warm-up included), how many gave a valid FAST string, not the fallback
+        # chunk (the constant that an invalid string becomes, which the midpoint baseline executes)
         out = {"calls": k, "calls_per_s": k / dt, "forwards_per_call": fw / k, "positions_per_call": pos / k,
+               "fast_decodes": len(obs), "fast_fallbacks": fallbacks,
                "gen_window": pol.layout.gen_len, "threads": torch.get_num_threads(), "mask": pol.mask_rule,
                "decode_mask": "causal" if cell.decoder in ("ar", "jacobi") else pol.mask_rule,
                "visual_cot": pol.layout.future_image}
@@ -601,6 +606,8 @@ def ablation_report(cfg: AblateConfig, ablation: str, out: Path) -> dict[str, An
     variants = cfg.ablations[ablation]
     choice = PAPER_CHOICE[ablation]
     rows, pairs = [], []
+    shared: dict[tuple[str, str], list] = {}        # (A, B) -> each seed's paired episodes
+    pooled_runs: dict[str, list] = {}               # variant -> each seed's results
     for seed in cfg.seeds:
         runs = {}
         for v in variants:
@@ -660,6 +667,7 @@ def ablation_report(cfg: AblateConfig, ablation: str, out: Path) -> dict[str, An
                         pairs.append({"seed": seed, "a": row["variant"], "b": v, "error": str(exc)})
                         continue
                     pairs.append({"seed": seed, "a": row["variant"], "b": v, **_pair(c.success)})
+                    shared.setdefault((row["variant"], v), []).append(c.shared)
             else:
                 row.update({"n": 0, "successes": 0, "rate": None, "ci95": None, "pending": True})
             rows.append(row)
@@ -673,11 +681,35 @@ def ablation_report(cfg: AblateConfig, ablation: str, out: Path) -> dict[str, An
                     pairs.append({"seed": seed, "a": a, "b": b, "error": str(exc)})
                     continue
                 pairs.append({"seed": seed, "a": a, "b": b, **_pair(c.success)})
-    return {"ablation": ablation, "paper_choice": choice, "variants": variants, "seeds": cfg.seeds, "rows": rows,
+                shared.setdefault((a, b), []).append(c.shared)
+        for v, run in runs.items():
+            pooled_runs.setdefault(v, []).append(run.results)
+    pooled = _pooled(cfg, variants, pooled_runs, shared)
+    return {"ablation": ablation, "pooled": pooled, "paper_choice": choice, "variants": variants, "seeds": cfg.seeds, "rows": rows,
             "paired": pairs, "config": {"dataset": cfg.dataset, "train_config": cfg.train_config, "train": cfg.train,
                                         "eval": dataclasses.asdict(cfg.eval), "speed_calls": cfg.speed_calls,
                                         "threads": cfg.threads},
             "paper_ordering_worst_to_best": [v for v in DEFAULT_VARIANTS[ablation] if v in variants]}
+
+
+def _pooled(cfg: AblateConfig, variants: list[str], results: dict[str, list], shared: dict) -> dict[str, Any] | None:
+    """With several seeds: each variant's episodes of every seed together (n = seeds x episodes), and each pair
+    compared over (seed, episode) pairs. Only variants (and pairs) finished in every seed are pooled."""
+    from vla_bench.compare import paired_success
+    from vla_bench.metrics import success_rate
+
+    k = len(cfg.seeds)
+    if k < 2:
+        return None
+    rows = []
+    for v in variants:
+        if len(results.get(v, [])) == k:
+            r = success_rate([e for res in results[v] for e in res])
+            rows.append({"variant": v, "n": r.n, "successes": r.k, "rate": r.value if r.n else None,
+                         "ci95": list(r.ci)})
+    pairs = [{"a": a, "b": b, **_pair(paired_success([p for seed_pairs in per_seed for p in seed_pairs]))}
+             for (a, b), per_seed in shared.items() if len(per_seed) == k]
+    return {"seeds": cfg.seeds, "rows": rows, "paired": pairs}
 
 
 def _pair(s: dict[str, Any]) -> dict[str, Any]:
@@ -708,7 +740,7 @@ def report_markdown(rep: dict[str, Any]) -> str:
              "success (with chain_length=1: the first subtask), Wilson 95% interval. Paper: CALVIN ABCD->D avg. "
              "len. (8B model), not comparable in scale, only in ordering.", ""]
     head = ["variant", "seed", "model (trained mask, visual CoT)", "decoder (decode mask)", "success", "95% CI",
-            "n", "calls/s", "forwards/call", "paper avg. len."]
+            "n", "calls/s", "forwards/call", "FAST valid", "paper avg. len."]
     if a == "decoding":
         head.append("paper tokens/s")
     lines += ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
@@ -717,7 +749,7 @@ def report_markdown(rep: dict[str, Any]) -> str:
         if r.get("baseline"):
             cells = [r["variant"], str(r["seed"]), f"`{r['policy'].split(':')[-1]}` (constant chunk)", "–",
                      "pending" if r.get("pending") else f"{_pct(r['rate'])} ({r['successes']}/{r['n']})",
-                     _ci(r.get("ci95")), str(r["n"]), "–", "–", "–"] + (["–"] if a == "decoding" else [])
+                     _ci(r.get("ci95")), str(r["n"]), "–", "–", "–", "–"] + (["–"] if a == "decoding" else [])
             lines.append("| " + " | ".join(cells) + " |")
             continue
         model = f"{r['model']} ({r.get('trained_mask', '?')}, {'yes' if r.get('trained_visual_cot', True) else 'no'}"
@@ -729,6 +761,7 @@ def report_markdown(rep: dict[str, Any]) -> str:
                  _ci(r.get("ci95")), str(r["n"]),
                  f"{sp['calls_per_s']:.2f}" if sp.get("calls_per_s") else "–",
                  f"{sp['forwards_per_call']:.1f}" if sp.get("forwards_per_call") else "–",
+                 f"{sp['fast_decodes'] - sp['fast_fallbacks']}/{sp['fast_decodes']}" if sp.get("fast_decodes") else "–",
                  f"{r['paper_avg_len']:.2f}" if r.get("paper_avg_len") is not None else "–"]
         if a == "decoding":
             cells.append(f"{r['paper_tokens_per_s']:.1f}" if r.get("paper_tokens_per_s") is not None else "–")
@@ -742,6 +775,17 @@ def report_markdown(rep: dict[str, Any]) -> str:
                 continue
             lines.append(f"| {p['seed']} | {p['a']} | {p['b']} | {p['n']} | {p['a_only']} | {p['b_only']} | "
                          f"{100 * p['diff']:+.1f} pts | {_ci(p['ci95'])} | {p['p_value']:.3f} |")
+    pooled = rep.get("pooled")
+    if pooled and pooled["rows"]:
+        seeds = ", ".join(str(x) for x in pooled["seeds"])
+        lines += ["", f"Seeds {seeds} pooled (each seed's episodes together; pairs over (seed, episode)):", "",
+                  "| variant | success | 95% CI | n |", "|---|---|---|---|"]
+        lines += [f"| {r['variant']} | {_pct(r['rate'])} ({r['successes']}/{r['n']}) | {_ci(r['ci95'])} | {r['n']} |"
+                  for r in pooled["rows"]]
+        if pooled["paired"]:
+            lines += ["", "| A | B | n | A only | B only | B - A | 95% CI | p |", "|---|---|---|---|---|---|---|---|"]
+            lines += [f"| {p['a']} | {p['b']} | {p['n']} | {p['a_only']} | {p['b_only']} | {100 * p['diff']:+.1f} pts "
+                      f"| {_ci(p['ci95'])} | {p['p_value']:.3f} |" for p in pooled["paired"]]
     return "\n".join(lines) + "\n"
 
 
