@@ -270,6 +270,11 @@ class PickPlace(Skill):
                 need = max(need, along.max() + 0.115) if need >= 0 else need
         if need == 0.0 or abs(need) > 0.08:
             return None
+        if ext[2] > 3.0 * min(ext[0], ext[1]):
+            # tall and thin (a book standing up): pushed across its thin side it falls over. Take it higher
+            # instead, near its top: there only the open fingers come down beside it, the hand stays above
+            self.high_grasp = True
+            return None
         return Nudge(self.obj, c[:2] + a[:2] * need)
 
     # geometry
@@ -352,6 +357,8 @@ class PickPlace(Skill):
             axis = body[:, short]
             point = centre.copy()
             point[2] = max(lo[2] + 0.5 * height, hi[2] - 0.03) if height > 0.05 else lo[2] + 0.6 * height
+            if getattr(self, "high_grasp", False):
+                point[2] = hi[2] - 0.018
             width = float(extent[short])
             if extent[1 - short] < MAX_OPENING - 0.01 and _hand_hits_open_drawer(p, point, axis) \
                     and not _hand_hits_open_drawer(p, point, body[:, 1 - short]):
