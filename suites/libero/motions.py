@@ -50,15 +50,16 @@ def flat(v: np.ndarray) -> np.ndarray:
 
 
 def move(ctx, target, axis, grip, max_speed: float = 1.0, pointing=DOWN, gain: float | None = None,
-         free_tilt: bool = False) -> np.ndarray:
+         free_tilt: bool = False, loose: bool = False) -> np.ndarray:
     """P-control of the hand towards ``target`` (m, world) and the hand frame ``hand_rotation(axis, pointing)``.
     ``free_tilt``: while the elbow is near straight, correct only the hand's yaw. There the OSC's orientation
     torque cancels the position torque (a far reach, e.g. carrying to a plate at the arm's edge) and the hand
-    stalls; letting the hand pitch a little lets it move and the elbow bend again."""
+    stalls; letting the hand pitch a little lets it move and the elbow bend again. ``loose``: the same, whatever
+    the elbow (a stall seen by the caller)."""
     k = ctx.gain if gain is None else gain
     dpos = np.clip(k * (np.asarray(target) - ctx.eef) / POS_SCALE, -max_speed, max_speed)
     err = Rotation.from_matrix(hand_rotation(axis, pointing) @ ctx.rot.T).as_rotvec()
-    if free_tilt and ctx.q is not None and ELBOW_LIMIT - float(ctx.q[3]) < ELBOW_MARGIN:
+    if loose or (free_tilt and ctx.q is not None and ELBOW_LIMIT - float(ctx.q[3]) < ELBOW_MARGIN):
         err[:2] = 0.0
     drot = np.clip(k * err / ROT_SCALE, -1.0, 1.0)
     return np.concatenate([dpos, drot, [grip]])
@@ -506,15 +507,20 @@ class PickPlace(Skill):
             if g.get("swings"):  # its bottom swings below where it hung at the lift: more room, slower carry
                 g["lift_z"] += 0.05
         lift_z = g["lift_z"]
-        if self.phase in ("lift", "carry", "lower") and not self._holding(p, eef, ctx.finger_gap):
+        if "entry" not in g:
+            g["entry"] = self._entry(p, eef)
+        if self.phase in ("lift", "carry", "lower", "stage", "level", "insert") \
+                and not self._holding(p, eef, ctx.finger_gap):
             return self._retry(ctx)
         if self.phase == "lift":
             target = np.array([eef[0], eef[1], lift_z]) if self.t_phase > 1 else g["point"] + [0, 0, 0.1]
             g.setdefault("lift_xy", eef[:2].copy())
             target[:2] = g["lift_xy"]
             if eef[2] > lift_z - 0.015 or self.t_phase > 50:
-                self._set("carry")
+                self._set("carry" if g["entry"] is None else "stage")
             return move(ctx, target, g["axis"], CLOSE, free_tilt=True)
+        if g["entry"] is not None and self.phase in ("stage", "level", "insert", "back"):
+            return self._insert_step(p, eef, rot, ctx, g["entry"], lift_z)
         offset = eef - obj_pos  # follow the object as it sits in the hand now
         if "slot" not in g:
             g["slot"] = self._slot(p)
@@ -542,7 +548,7 @@ class PickPlace(Skill):
             return move(ctx, target, carry_axis, CLOSE, free_tilt=True, max_speed=0.5 if g["slot"] else 1.0)
         if self.phase == "release":
             if self.t_phase >= 10:
-                self._set("retreat")
+                self._set("retreat" if g.get("entry") is None else "back")
             return np.array([0, 0, 0, 0, 0, 0, OPEN], dtype=np.float64)
         # retreat: up and away; if the goal is not met the object fell badly: try again
         if self.t_phase > 15:
@@ -554,7 +560,66 @@ class PickPlace(Skill):
             self._set("align" if self.attempts < MAX_ATTEMPTS else "done")
         return move(ctx, eef + np.array([0, 0, 0.1]), g.get("axis", rot[:, 1]), OPEN)
 
+    def _entry(self, p, eef) -> dict[str, Any] | None:
+        """In(obj, a region under its fixture's roof, open on one side: a shelf's compartment): how to slide
+        the object in sideways. Held by its top and hanging below the fingers, the object is turned with the
+        hand (about the finger axis) until the hand points into the region; the object then sticks out ahead
+        of the fingertips, on its edge, and goes in while the hand stays outside."""
+        site = p["sites"].get(self.dest)
+        if self.relation != "in" or site is None or site.get("side_entry") is None:
+            return None
+        u = flat(np.asarray(site["side_entry"], dtype=np.float64))
+        o = p["objects"][self.obj]
+        f = p["objects"][site["parent"]]
+        half = np.abs(site["xmat"]) @ site["size"]
+        c = np.asarray(site["pos"], dtype=np.float64)
+        reach = float(eef[2] - o["aabb"][0][2])  # how far the object will stick out past the fingertips
+        mouth = float(min(f["aabb"][0] @ u, f["aabb"][1] @ u))  # the fixture's open face, along u
+        return {"u": u, "c": c, "floor": float(c[2] - half[2]), "top": float(c[2] + half[2]),
+                "reach": reach, "mouth": mouth, "fa": flat(np.cross(UP, u))}
+
+    def _insert_step(self, p, eef, rot, ctx, e, lift_z) -> np.ndarray:
+        u, fa = e["u"], same_way(e["fa"], rot)
+        o = p["objects"][self.obj]
+        lateral = e["c"] - (e["c"] @ u) * u  # the region's middle across u
+        # fingertips here: the object 3 cm short of the mouth (the wrist, farther back, stays clear of the table's clutter)
+        stage = lateral + u * (e["mouth"] - e["reach"] - 0.03)
+        if self.phase == "stage":  # over the staging point, still pointing down, fingers across u
+            target = np.array([stage[0], stage[1], lift_z])
+            if (np.linalg.norm((target - eef)[:2]) < 0.015 and yaw_error(rot, fa) < 0.08) or self.t_phase > 80:
+                self._set("level")
+            return move(ctx, target, fa, CLOSE, max_speed=0.8)
+        # the object's underside just above the region's floor, once the hand has turned most of the way
+        turn_err = float(np.linalg.norm(Rotation.from_matrix(hand_rotation(fa, u) @ rot.T).as_rotvec()))
+        z = eef[2] - (float(o["aabb"][0][2]) - (e["floor"] + 0.012)) if turn_err < 0.3 else lift_z
+        g = self.grasp
+        if self.phase == "level":
+            target = np.array([stage[0], stage[1], z])
+            g.setdefault("level_hist", []).append(float(eef[2]))
+            # turned but stuck above the height (the OSC's turning and lowering torques cancel): let it tilt
+            g["loose"] = g.get("loose") or (turn_err < 0.3 and len(g["level_hist"]) > 10
+                                            and abs(g["level_hist"][-10] - eef[2]) < 0.002 and abs(eef[2] - z) > 0.01)
+            if (turn_err < 0.08 and abs(eef[2] - z) < 0.01) or (g["loose"] and abs(eef[2] - z) < 0.008) \
+                    or self.t_phase > 90:
+                self._set("insert")
+            return move(ctx, target, fa, CLOSE, pointing=u, max_speed=0.6, loose=g["loose"])
+        if self.phase == "insert":  # along u until the fingertips reach the mouth
+            tip = e["mouth"] - 0.012
+            g.setdefault("ins_hist", []).append(float(eef @ u))
+            stalled = len(g["ins_hist"]) > 8 and g["ins_hist"][-1] - g["ins_hist"][-8] < 0.003
+            if eef @ u > tip - 0.004 or stalled or self.t_phase > 80:
+                self._set("release")
+            target = lateral + u * tip
+            target[2] = z
+            return move(ctx, target, fa, CLOSE, pointing=u, max_speed=0.4, loose=g.get("loose", False))
+        # back: out along -u with the fingers open and the hand level, then the usual retreat
+        if self.t_phase > 12:
+            self._set("retreat")
+        return move(ctx, eef - u * 0.08, fa, OPEN, pointing=u, max_speed=0.6)
+
     def _holding(self, p, eef, finger_gap) -> bool:
+        if self.phase in ("level", "insert"):  # turning with the hand: the offset turns too; only the fingers tell
+            return bool(finger_gap > CLOSED_ON_NOTHING)
         drift = np.linalg.norm(eef - np.asarray(p["objects"][self.obj]["pos"]) - self.grasp["offset"])
         return bool(drift < (0.10 if self.grasp.get("pivots") else 0.03) and finger_gap > CLOSED_ON_NOTHING)
 

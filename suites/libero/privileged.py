@@ -98,6 +98,36 @@ def articulation(env, joint: str, owner: str) -> dict[str, Any]:
     return entry
 
 
+def _side_entry(m, d, root: int, site: dict[str, Any]) -> np.ndarray | None:
+    """A region under a roof of its fixture (a shelf's compartment): the one horizontal direction (world,
+    from outside into the region) along which nothing of the fixture stands between the region and the
+    outside, or None (open above, or not open on exactly one side)."""
+    half = np.abs(site["xmat"]) @ site["size"]
+    c = np.asarray(site["pos"])
+    gb = np.stack([_geom_box(m, d, g) for g in _subtree_geoms(m, root)])
+    if not len(gb):
+        return None
+
+    def blocked(p0, p1) -> bool:
+        pts = p0 + np.linspace(0.0, 1.0, 40)[:, None] * (p1 - p0)
+        inside = np.all((pts[:, None, :] > gb[None, :, 0] - 0.003) & (pts[:, None, :] < gb[None, :, 1] + 0.003), axis=2)
+        return bool(inside.any())
+
+    lo, hi = gb[:, 0].min(0), gb[:, 1].max(0)
+    if not blocked(c, np.array([c[0], c[1], hi[2] + 0.01])):
+        return None  # open above: put things in from above
+    open_dirs = []
+    for k in (0, 1):
+        for sgn in (1.0, -1.0):
+            end = c.copy()
+            end[k] = (hi[k] if sgn > 0 else lo[k]) + sgn * 0.01
+            if not blocked(c, end):
+                u = np.zeros(3)
+                u[k] = -sgn  # into the region
+                open_dirs.append(u)
+    return open_dirs[0] if len(open_dirs) == 1 else None
+
+
 def privileged_state(env) -> dict[str, Any]:
     """``env`` is LIBERO's inner robosuite env (``ControlEnv.env``)."""
     sim, model = env.sim, env.sim.model
@@ -147,6 +177,12 @@ def privileged_state(env) -> dict[str, Any]:
             "parent": getattr(site, "parent_name", None),
             "joints": list(getattr(site, "joints", None) or []),
         }
+    for name, site in sites.items():
+        parent = site["parent"]
+        if parent in env.fixtures_dict and parent in env.obj_body_id and not site["joints"]:
+            entry = _side_entry(model._model, sim.data._data, env.obj_body_id[parent], site)
+            if entry is not None:
+                site["side_entry"] = entry
     goal = [list(g) for g in env.parsed_problem["goal_state"]]
     robot = env.robots[0]
     left = sim.data.body_xpos[model.body_name2id("gripper0_leftfinger")]
