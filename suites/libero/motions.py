@@ -579,8 +579,10 @@ class PickPlace(Skill):
                 "reach": reach, "mouth": mouth, "fa": flat(np.cross(UP, u))}
 
     def _insert_step(self, p, eef, rot, ctx, e, lift_z) -> np.ndarray:
-        u, fa = e["u"], same_way(e["fa"], rot)
         o = p["objects"][self.obj]
+        if "handle" in o:  # held flat by its long handle (a pan): no turn; the pan ahead of the hand, pushed in
+            return self._slide_flat_step(p, eef, rot, ctx, e, lift_z)
+        u, fa = e["u"], same_way(e["fa"], rot)
         lateral = e["c"] - (e["c"] @ u) * u  # the region's middle across u
         # fingertips here: the object 3 cm short of the mouth (the wrist, farther back, stays clear of the table's clutter)
         stage = lateral + u * (e["mouth"] - e["reach"] - 0.03)
@@ -616,6 +618,44 @@ class PickPlace(Skill):
         if self.t_phase > 12:
             self._set("retreat")
         return move(ctx, eef - u * 0.08, fa, OPEN, pointing=u, max_speed=0.6)
+
+    def _slide_flat_step(self, p, eef, rot, ctx, e, lift_z) -> np.ndarray:
+        """``_insert_step`` for an object held by its long handle: the hand stays pointing down and turns about
+        the vertical so the object lies ahead of it along u; lowered to just above the region's floor, then
+        moved along u until the object's middle is at the region's (the hand stops short of the mouth)."""
+        u = e["u"]
+        o = p["objects"][self.obj]
+        g = self.grasp
+        fa = same_way(flat(np.cross(UP, u)), rot, ctx.q)
+        pos = np.asarray(o["pos"], dtype=np.float64)
+        ext = o["local_aabb"][1] - o["local_aabb"][0]
+        if "lead" not in g:  # from the fingers to the object's far edge
+            g["lead"] = float(np.linalg.norm((pos - eef)[:2]) + 0.5 * min(ext[0], ext[1]))
+        lateral = e["c"] - (e["c"] @ u) * u
+        stage = lateral + u * (e["mouth"] - g["lead"] - 0.03)
+        z = eef[2] - (float(o["aabb"][0][2]) - (e["floor"] + 0.012))
+        if self.phase == "stage":
+            target = np.array([stage[0], stage[1], lift_z])
+            if (np.linalg.norm((target - eef)[:2]) < 0.015 and yaw_error(rot, fa) < 0.06) or self.t_phase > 80:
+                self._set("level")
+            return move(ctx, target, fa, CLOSE, max_speed=0.6, free_tilt=True)
+        if self.phase == "level":  # down to the floor's height, still short of the mouth
+            target = np.array([stage[0], stage[1], z])
+            if abs(eef[2] - z) < 0.008 or self.t_phase > 60:
+                self._set("insert")
+            return move(ctx, target, fa, CLOSE, max_speed=0.5, free_tilt=True)
+        if self.phase == "insert":
+            stop = min(float(eef @ u + (e["c"] - pos) @ u), e["mouth"] - 0.045)
+            g.setdefault("ins_hist", []).append(float(eef @ u))
+            stalled = len(g["ins_hist"]) > 8 and g["ins_hist"][-1] - g["ins_hist"][-8] < 0.003
+            if eef @ u > stop - 0.005 or stalled or self.t_phase > 80:
+                self._set("release")
+            target = eef + u * (stop - eef @ u)
+            target[2] = z
+            return move(ctx, target, fa, CLOSE, max_speed=0.4, free_tilt=True)
+        if self.t_phase > 10:  # back: up and out along -u
+            self._set("retreat")
+        return move(ctx, eef - u * 0.05 + UP * 0.05, fa, OPEN, max_speed=0.6)
 
     def _holding(self, p, eef, finger_gap) -> bool:
         if self.phase in ("level", "insert"):  # turning with the hand: the offset turns too; only the fingers tell
