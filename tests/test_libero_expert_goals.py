@@ -1,6 +1,6 @@
 """The LIBERO expert's goal families, one real short rollout each (physics only): open a drawer, push a plate,
 turn a stove knob, close and open a microwave's hinged door, a two-predicate goal (turn the stove on, then put the moka pot on it),
-and an object slid sideways into a roofed compartment (a book onto a shelf's layer)."""
+and an object slid sideways into a roofed compartment (a book onto a shelf's layer, a mug into a microwave)."""
 from __future__ import annotations
 
 import importlib.util
@@ -55,7 +55,8 @@ def _rollout(env, spec):
     ("libero_90", 33, 0, ["PushDoor"]),  # close the microwave (a hinged door)
     ("libero_90", 35, 0, ["PullDoor"]),  # open the microwave by its handle bar
     ("libero_90", 86, 0, ["PickPlace"]),  # a book into a shelf's compartment, slid in from its open side
-], ids=["drawer", "push", "knob", "two-step", "door-close", "door-open", "shelf-side-entry"])
+    ("libero_10", 9, 0, ["PickPlace", "PushDoor"]),  # a mug into the open microwave, then shut its door
+], ids=["drawer", "push", "knob", "two-step", "door-close", "door-open", "shelf-side-entry", "microwave-in"])
 def test_expert_goal_family(suite, env, split, task, k, skills):
     spec = _episode(suite, split, task, k)
     res, obs, planned = _rollout(env, spec)

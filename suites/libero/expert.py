@@ -14,7 +14,8 @@ Order: switch and open first, then the placements, then the closings (put the bo
 shut it); a drawer that nothing goes into is shut first (it may hang over the object to pick). Each skill runs until its own predicate holds (``privileged["goal_holds"]``) or it gives up; a
 later skill never undoes an earlier one on purpose. Goals it has no skill for are
 refused at the first ``act`` with ``on_unsupported="error"``, or held still with ``"hold"``: ``in`` a
-microwave (the object would have to go in sideways through the door's opening, under its top) is refused.
+region under its fixture's roof goes in sideways through the one open side (a shelf's layer, an open
+microwave; ``PickPlace._entry``); ``in`` a shut microwave is refused.
 """
 from __future__ import annotations
 
@@ -61,10 +62,10 @@ def plan_for(goal: list[list[str]], p: dict, preclose: bool = False) -> list[M.S
             o = p["objects"][obj]
             ext = o["local_aabb"][1] - o["local_aabb"][0]
             site = p["sites"].get(dest)
-            if kind == "in" and site is not None and any(
+            if kind == "in" and site is not None and site.get("side_entry") is None and any(
                     a["owner"] == site.get("parent") and a["type"] == "hinge" and not a.get("turnon_ranges")
                     for a in p["articulations"].values()):
-                return None  # into a microwave: through its front opening, which the hand from above does not fit
+                return None  # into a shut microwave (or one whose opening was not found): not done
             if kind == "on" and site is not None and not site.get("parent") and ext[2] < FLAT \
                     and min(ext[0], ext[1]) > M.MAX_OPENING:
                 middle.append(M.PushObject(i, obj, dest))

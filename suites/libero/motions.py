@@ -573,17 +573,27 @@ class PickPlace(Skill):
         f = p["objects"][site["parent"]]
         half = np.abs(site["xmat"]) @ site["size"]
         c = np.asarray(site["pos"], dtype=np.float64)
+        mid = np.asarray(site.get("side_mid", c), dtype=np.float64)
         reach = float(eef[2] - o["aabb"][0][2])  # how far the object will stick out past the fingertips
-        mouth = float(min(f["aabb"][0] @ u, f["aabb"][1] @ u))  # the fixture's open face, along u
-        return {"u": u, "c": c, "floor": float(c[2] - half[2]), "top": float(c[2] + half[2]),
+        # the fixture's open face along u: its box's, unless something sticks out in front of the opening (an
+        # open door): then the region's near face, 1 cm out
+        mouth = max(float(min(f["aabb"][0] @ u, f["aabb"][1] @ u)), float(c @ u - np.abs(u) @ half) - 0.01)
+        return {"u": u, "c": c, "mid": mid, "floor": float(c[2] - half[2]), "top": float(c[2] + half[2]),
                 "reach": reach, "mouth": mouth, "fa": flat(np.cross(UP, u))}
 
     def _insert_step(self, p, eef, rot, ctx, e, lift_z) -> np.ndarray:
         o = p["objects"][self.obj]
         if "handle" in o:  # held flat by its long handle (a pan): no turn; the pan ahead of the hand, pushed in
             return self._slide_flat_step(p, eef, rot, ctx, e, lift_z)
-        u, fa = e["u"], same_way(e["fa"], rot)
-        lateral = e["c"] - (e["c"] @ u) * u  # the region's middle across u
+        u = e["u"]
+        g = self.grasp
+        side = (o["aabb"][0] + o["aabb"][1]) / 2 - eef
+        if "fa" not in g:
+            g["fa"] = self._entry_axis(p, e, side @ rot[:, 1], same_way(e["fa"], rot, ctx.q))
+        fa = g["fa"]
+        # the object's middle on the opening's middle across u (a mug held by its rim is off the hand's centre;
+        # turning about the finger axis keeps that offset)
+        lateral = e["mid"] - (e["mid"] @ u) * u - (side @ fa) * fa
         # fingertips here: the object 3 cm short of the mouth (the wrist, farther back, stays clear of the table's clutter)
         stage = lateral + u * (e["mouth"] - e["reach"] - 0.03)
         if self.phase == "stage":  # over the staging point, still pointing down, fingers across u
@@ -593,8 +603,8 @@ class PickPlace(Skill):
             return move(ctx, target, fa, CLOSE, max_speed=0.8)
         # the object's underside just above the region's floor, once the hand has turned most of the way
         turn_err = float(np.linalg.norm(Rotation.from_matrix(hand_rotation(fa, u) @ rot.T).as_rotvec()))
-        z = eef[2] - (float(o["aabb"][0][2]) - (e["floor"] + 0.012)) if turn_err < 0.3 else lift_z
-        g = self.grasp
+        raise_z = g.get("raise", 0.0)  # stuck going in (the drooping object rubs on the floor's lip): a bit higher
+        z = eef[2] - (float(o["aabb"][0][2]) - (e["floor"] + 0.012 + raise_z)) if turn_err < 0.3 else lift_z
         if self.phase == "level":
             target = np.array([stage[0], stage[1], z])
             g.setdefault("level_hist", []).append(float(eef[2]))
@@ -609,7 +619,10 @@ class PickPlace(Skill):
             tip = e["mouth"] - 0.012
             g.setdefault("ins_hist", []).append(float(eef @ u))
             stalled = len(g["ins_hist"]) > 8 and g["ins_hist"][-1] - g["ins_hist"][-8] < 0.003
-            if eef @ u > tip - 0.004 or stalled or self.t_phase > 80:
+            if stalled and g.get("raise", 0.0) < 0.02 and eef @ u < tip - 0.02:
+                g["raise"] = g.get("raise", 0.0) + 0.01
+                g["ins_hist"] = []
+            elif eef @ u > tip - 0.004 or stalled or self.t_phase > 80:
                 self._set("release")
             target = lateral + u * tip
             target[2] = z
@@ -618,6 +631,22 @@ class PickPlace(Skill):
         if self.t_phase > 12:
             self._set("retreat")
         return move(ctx, eef - u * 0.08, fa, OPEN, pointing=u, max_speed=0.6)
+
+    def _entry_axis(self, p, e, offset: float, preferred: np.ndarray) -> np.ndarray:
+        """The finger axis (+-across u) to carry the object in with: the object sits ``offset`` along the hand's
+        finger axis, so the hand (21 cm along it) lands on one side of the opening or the other; of the two,
+        the one whose hand stays off the fixture's moving parts standing in front (an open door)."""
+        u = e["u"]
+        owner = p["sites"][self.dest].get("parent")
+        boxes = [a["box"] for a in p["articulations"].values() if a["owner"] == owner and "box" in a]
+
+        def hits(F):
+            eef_lat = e["mid"] - (e["mid"] @ u) * u - offset * F
+            base = eef_lat + u * (e["mouth"] - 0.06)
+            pts = [base + t * 0.105 * F for t in np.linspace(-1, 1, 9)]
+            return any(np.all(q[:2] > b[0][:2] - 0.02) and np.all(q[:2] < b[1][:2] + 0.02) for q in pts for b in boxes)
+
+        return -preferred if hits(preferred) and not hits(-preferred) else preferred
 
     def _slide_flat_step(self, p, eef, rot, ctx, e, lift_z) -> np.ndarray:
         """``_insert_step`` for an object held by its long handle: the hand stays pointing down and turns about
@@ -631,7 +660,7 @@ class PickPlace(Skill):
         ext = o["local_aabb"][1] - o["local_aabb"][0]
         if "lead" not in g:  # from the fingers to the object's far edge
             g["lead"] = float(np.linalg.norm((pos - eef)[:2]) + 0.5 * min(ext[0], ext[1]))
-        lateral = e["c"] - (e["c"] @ u) * u
+        lateral = e["mid"] - (e["mid"] @ u) * u
         stage = lateral + u * (e["mouth"] - g["lead"] - 0.03)
         z = eef[2] - (float(o["aabb"][0][2]) - (e["floor"] + 0.012))
         if self.phase == "stage":
@@ -658,7 +687,7 @@ class PickPlace(Skill):
         return move(ctx, eef - u * 0.05 + UP * 0.05, fa, OPEN, max_speed=0.6)
 
     def _holding(self, p, eef, finger_gap) -> bool:
-        if self.phase in ("level", "insert"):  # turning with the hand: the offset turns too; only the fingers tell
+        if self.phase in ("stage", "level", "insert"):  # turning with the hand: the offset turns too; the fingers tell
             return bool(finger_gap > CLOSED_ON_NOTHING)
         drift = np.linalg.norm(eef - np.asarray(p["objects"][self.obj]["pos"]) - self.grasp["offset"])
         return bool(drift < (0.10 if self.grasp.get("pivots") else 0.03) and finger_gap > CLOSED_ON_NOTHING)

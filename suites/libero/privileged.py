@@ -98,10 +98,11 @@ def articulation(env, joint: str, owner: str) -> dict[str, Any]:
     return entry
 
 
-def _side_entry(m, d, root: int, site: dict[str, Any]) -> np.ndarray | None:
+def _side_entry(m, d, root: int, site: dict[str, Any]) -> tuple[np.ndarray, np.ndarray] | None:
     """A region under a roof of its fixture (a shelf's compartment): the one horizontal direction (world,
     from outside into the region) along which nothing of the fixture stands between the region and the
-    outside, or None (open above, or not open on exactly one side)."""
+    outside, and the middle of the free width across it at the region's centre (a microwave's cavity is not
+    centred on its region); or None (open above, or not open on exactly one side)."""
     half = np.abs(site["xmat"]) @ site["size"]
     c = np.asarray(site["pos"])
     gb = np.stack([_geom_box(m, d, g) for g in _subtree_geoms(m, root)])
@@ -125,7 +126,23 @@ def _side_entry(m, d, root: int, site: dict[str, Any]) -> np.ndarray | None:
                 u = np.zeros(3)
                 u[k] = -sgn  # into the region
                 open_dirs.append(u)
-    return open_dirs[0] if len(open_dirs) == 1 else None
+    if len(open_dirs) != 1:
+        return None
+    u = open_dirs[0]
+    k = 1 if abs(u[0]) > 0.5 else 0  # the horizontal axis across u
+    free = []
+    for sgn in (1.0, -1.0):  # walk out from the centre across u until a geom of the fixture
+        w = 0.0
+        while w < 0.4:
+            q = c.copy()
+            q[k] += sgn * (w + 0.005)
+            if np.any(np.all((q > gb[:, 0] - 0.001) & (q < gb[:, 1] + 0.001), axis=1)):
+                break
+            w += 0.005
+        free.append(sgn * w)
+    mid = c.copy()
+    mid[k] += 0.5 * (free[0] + free[1])
+    return u, mid
 
 
 def privileged_state(env) -> dict[str, Any]:
@@ -182,7 +199,7 @@ def privileged_state(env) -> dict[str, Any]:
         if parent in env.fixtures_dict and parent in env.obj_body_id and not site["joints"]:
             entry = _side_entry(model._model, sim.data._data, env.obj_body_id[parent], site)
             if entry is not None:
-                site["side_entry"] = entry
+                site["side_entry"], site["side_mid"] = entry
     goal = [list(g) for g in env.parsed_problem["goal_state"]]
     robot = env.robots[0]
     left = sim.data.body_xpos[model.body_name2id("gripper0_leftfinger")]
