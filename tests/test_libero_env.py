@@ -114,14 +114,19 @@ def test_expert_solves_a_pick_and_place_task_and_limits_hold(suite, spec):
 
 
 def test_expert_refuses_goals_it_cannot_do(suite):
-    drawer = suite.episodes("libero_10")[9 * 50]  # the mug in the microwave and close it: no door skill
+    episode = suite.episodes("libero_10")[9 * 50]  # the mug in the microwave and close it: planned (side entry)
     env = suite.make_env(EnvConfig(cameras=(), privileged=True))
     try:
-        obs = env.reset(drawer)
+        obs = env.reset(episode)
         policy = make_policy("libero-expert")
-        policy.reset(drawer, env.action_spec)
+        policy.reset(episode, env.action_spec)
+        assert np.asarray(policy.act(obs)).reshape(-1, 7).shape[1] == 7
+        # the same real scene with a goal no skill does: turning on a bowl (not a knob)
+        bowl = next(o for o in obs.privileged["objects"] if "mug" not in o)
+        odd = dataclasses.replace(obs, privileged={**obs.privileged, "goal": [["Turnon", bowl]]})
+        policy.reset(episode, env.action_spec)
         with pytest.raises(VlaBenchError, match="cannot do the goal"):
-            policy.act(obs)
+            policy.act(odd)
         with pytest.raises(VlaBenchError, match="privileged"):
             policy.act(dataclasses.replace(obs, privileged=None))
     finally:
