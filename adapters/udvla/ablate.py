@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import csv
 import dataclasses
+import fcntl
 import json
 import os
 import shutil
@@ -77,7 +78,7 @@ CALVIN_ARTICULATED = ["open_drawer", "close_drawer", "move_slider_left", "move_s
 # (800 steps measured 1.5 s/step on the shared core: 4 models would have taken 75 min before any evaluation).
 # ``--preset medium``: the run of benchmarks/ABLATIONS.md sized to the issue's budget (3 h on 2 cores, one process
 # per seed: ``make ablate``): 1500 steps (train-demo's model learned valid FAST by 2500; 400 did not), hidden 96
-# (0.55 s/step on one idle core, 0.72 at hidden 128), 2 seeds, 4 episodes per task (32 per cell).
+# (0.55 s/step on one core with the other busy, 0.72 at hidden 128), 2 seeds, 4 episodes per task (32 per cell).
 PRESETS: dict[str, dict[str, Any]] = {
     "medium": {
         "train_config": "docs/train-demo.yaml",
@@ -365,8 +366,6 @@ class Ablation:
     def shared_prep(self) -> Path:
         from vla_bench.adapters.udvla.train_udvla import prepare
 
-        import fcntl
-
         root = self.out / "shared"
         prep = root / "prep"
         root.mkdir(parents=True, exist_ok=True)
@@ -409,41 +408,32 @@ class Ablation:
         return d
 
     def evaluate_cell(self, cell: Cell, model_dir: Path) -> Path:
-        from vla_bench.runner import EvalConfig, evaluate
-
-        ev = self.cfg.eval
-        run = self.out / "runs" / cell.run_name
-        expected = self._expected_episodes()
-        if run.exists() and expected is not None and _finished(run) >= expected:
-            return run
-        self.log(f"eval {cell.run_name}: {ev.suite} {ev.split or ''} {expected if expected is not None else '?'} "
-                 f"episodes, {ev.workers} worker(s)")
-        t0 = time.time()
-        evaluate(EvalConfig(suite=ev.suite, split=ev.split, policy="udvla", suite_options=dict(ev.suite_args),
-                            policy_options=policy_options(self.cfg, model_dir, cell.decoder),
-                            episodes=ev.episodes, episodes_per_task=ev.episodes_per_task, tasks=ev.tasks,
-                            workers=ev.workers, run_name=cell.run_name, results_dir=str(self.out / "runs"),
-                            episode_timeout=ev.episode_timeout, progress=self.progress,
-                            label=f"udvla-{cell.model}-{cell.decoder}"))
-        self.log(f"eval {cell.run_name}: done in {time.time() - t0:.0f}s")
-        return run
+        return self._evaluate(cell.run_name, "udvla", policy_options(self.cfg, model_dir, cell.decoder),
+                              f"udvla-{cell.model}-{cell.decoder}")
 
     def evaluate_baseline(self, name: str, seed: int, model_dir: Path) -> Path:
         """A baseline policy on the same episodes (``midpoint`` reads the bundle's normaliser, shared by every
         model of the run)."""
+        return self._evaluate(f"{name}-s{seed}", BASELINES[name], {"checkpoint": str(model_dir)}, f"baseline-{name}")
+
+    def _evaluate(self, run_name: str, policy: str, options: dict[str, Any], label: str) -> Path:
+        """One cell through the runner on the run's episode selection; a finished run is not redone."""
         from vla_bench.runner import EvalConfig, evaluate
 
         ev = self.cfg.eval
-        run = self.out / "runs" / f"{name}-s{seed}"
+        run = self.out / "runs" / run_name
         expected = self._expected_episodes()
         if run.exists() and expected is not None and _finished(run) >= expected:
             return run
-        self.log(f"eval {run.name}: baseline {BASELINES[name]}")
-        evaluate(EvalConfig(suite=ev.suite, split=ev.split, policy=BASELINES[name], suite_options=dict(ev.suite_args),
-                            policy_options={"checkpoint": str(model_dir)}, episodes=ev.episodes,
-                            episodes_per_task=ev.episodes_per_task, tasks=ev.tasks, workers=ev.workers,
-                            run_name=run.name, results_dir=str(self.out / "runs"), episode_timeout=ev.episode_timeout,
-                            progress=self.progress, label=f"baseline-{name}"))
+        self.log(f"eval {run_name}: {policy}, {ev.suite} {ev.split or ''} "
+                 f"{expected if expected is not None else '?'} episodes, {ev.workers} worker(s)")
+        t0 = time.time()
+        evaluate(EvalConfig(suite=ev.suite, split=ev.split, policy=policy, suite_options=dict(ev.suite_args),
+                            policy_options=options, episodes=ev.episodes, episodes_per_task=ev.episodes_per_task,
+                            tasks=ev.tasks, workers=ev.workers, run_name=run_name,
+                            results_dir=str(self.out / "runs"), episode_timeout=ev.episode_timeout,
+                            progress=self.progress, label=label))
+        self.log(f"eval {run_name}: done in {time.time() - t0:.0f}s")
         return run
 
     def _expected_episodes(self) -> int | None:
@@ -685,10 +675,10 @@ def ablation_report(cfg: AblateConfig, ablation: str, out: Path) -> dict[str, An
         for v, run in runs.items():
             pooled_runs.setdefault(v, []).append(run.results)
     pooled = _pooled(cfg, variants, pooled_runs, shared)
-    return {"ablation": ablation, "pooled": pooled, "paper_choice": choice, "variants": variants, "seeds": cfg.seeds, "rows": rows,
-            "paired": pairs, "config": {"dataset": cfg.dataset, "train_config": cfg.train_config, "train": cfg.train,
-                                        "eval": dataclasses.asdict(cfg.eval), "speed_calls": cfg.speed_calls,
-                                        "threads": cfg.threads},
+    return {"ablation": ablation, "paper_choice": choice, "variants": variants, "seeds": cfg.seeds, "rows": rows,
+            "paired": pairs, "pooled": pooled,
+            "config": {"dataset": cfg.dataset, "train_config": cfg.train_config, "train": cfg.train,
+                       "eval": dataclasses.asdict(cfg.eval), "speed_calls": cfg.speed_calls, "threads": cfg.threads},
             "paper_ordering_worst_to_best": [v for v in DEFAULT_VARIANTS[ablation] if v in variants]}
 
 

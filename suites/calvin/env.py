@@ -83,37 +83,31 @@ class CameraFrame(Mapping):
     read only until the env steps again (the world has moved on); reading it later is an error, not a wrong
     image. Pickling (to a policy service or Ray) and copying render it first."""
 
-    def __init__(self, sim: CalvinSim, cameras: tuple[str, ...], tick: int, env: "CalvinEpisodeEnv"):
-        self._sim, self._cameras, self._tick, self._env = sim, cameras, tick, env
-        self._images: dict[str, np.ndarray] | None = None
+    def __init__(self, env: "CalvinEpisodeEnv", tick: int):
+        self._env, self._tick = env, tick
+        self._images: dict[str, np.ndarray] = {}  # rendered so far (a policy may read one camera only)
 
-    def _load(self) -> dict[str, np.ndarray]:
-        if self._images is None:
+    def __getitem__(self, key: str) -> np.ndarray:
+        if key not in self._images:
+            if not key.startswith("rgb_") or key[4:] not in self._env.cameras:
+                raise KeyError(key)
             if self._env._tick != self._tick:
                 raise VlaBenchError("CALVIN observation images were read after the env stepped on; read "
                                     "obs.images (or keep a copy) before the next step")
-            self._images = {f"rgb_{c}": self._sim.render(c)[0] for c in self._cameras}
-        return self._images
-
-    def __getitem__(self, key: str) -> np.ndarray:
-        if key not in self._names():
-            raise KeyError(key)
-        return self._load()[key]
-
-    def _names(self) -> list[str]:
-        return [f"rgb_{c}" for c in self._cameras]
+            self._images[key] = self._env.sim.render(key[4:])[0]
+        return self._images[key]
 
     def __iter__(self):
-        return iter(self._names())
+        return iter(f"rgb_{c}" for c in self._env.cameras)
 
     def __len__(self) -> int:
-        return len(self._cameras)
+        return len(self._env.cameras)
 
     def __reduce__(self):
-        return (dict, (dict(self._load()),))
+        return (dict, (dict(self),))
 
     def __deepcopy__(self, memo):
-        return {k: v.copy() for k, v in self._load().items()}
+        return {k: v.copy() for k, v in self.items()}
 
 
 class CalvinEpisodeEnv:
@@ -213,7 +207,7 @@ class CalvinEpisodeEnv:
     # ------------------------------------------------------------------ helpers
     def _observation(self, raw: dict) -> Observation:
         i = min(self.index, len(self.subtasks) - 1)
-        images = (CameraFrame(self.sim, self.cameras, self._tick, self) if self._lazy
+        images = (CameraFrame(self, self._tick) if self._lazy
                   else {k: v for k, v in raw["rgb_obs"].items()})
         depth = dict(raw["depth_obs"]) if self.config.depth else {}
         priv = None
