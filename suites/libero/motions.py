@@ -28,6 +28,8 @@ TILT = 0.8  # PushHandle: horizontal lean of the fingers per unit down
 ELBOW_LIMIT = -0.0698  # Panda joint 4's upper limit: the elbow straight
 FAR_REACH = 0.70  # an object farther than this (m, horizontally) from the robot's base is at the edge of reach
 WRIST_LIMIT = 2.8973  # Panda joint 7's range is +-this
+LOW_HANDLE = 0.09  # a drawer handle lower than this (m) above its cabinet's base: the level hand does not fit
+HOOK_PITCH = np.radians(60.0)  # PullHandle on a low handle: the fingers point this far below level
 ELBOW_MARGIN = 0.35  # joint 4 this close (rad) to its limit: the OSC can stall (see ``move``)
 
 
@@ -74,6 +76,25 @@ def same_way(axis: np.ndarray, rot: np.ndarray, q: np.ndarray | None = None) -> 
         if abs(float(q[6]) - d) > WRIST_LIMIT - 0.25:
             axis = -axis
     return axis
+
+
+def level_finger_axis(ctx, pointing: np.ndarray) -> np.ndarray:
+    """For a level hand (fingers along ``pointing``, closing vertically): UP or DOWN, whichever turns joint 7
+    (the wrist, about the hand's own axis) less far towards its stops. The turn about the hand's axis is
+    estimated from the rotation vector of the whole re-orientation (KITCHEN_SCENE4: after shutting the bottom
+    drawer, turning level with UP ran the wrist into -2.90 rad and the hand stopped 15 cm above the handle)."""
+    if ctx.q is None:
+        return UP
+
+    # UP unless it would take the wrist near its stop and DOWN would not
+    return DOWN if wrist_after(ctx, UP, pointing) > WRIST_LIMIT - 0.25 > wrist_after(ctx, DOWN, pointing) else UP
+
+
+def wrist_after(ctx, axis: np.ndarray, pointing: np.ndarray) -> float:
+    """|joint 7| after turning the hand to ``hand_rotation(axis, pointing)``, estimated from the rotation
+    vector's part along the hand's own axis (joint 7 turns the hand about it)."""
+    rv = Rotation.from_matrix(hand_rotation(axis, pointing) @ ctx.rot.T).as_rotvec()
+    return abs(float(ctx.q[6]) + float(rv @ ctx.rot[:, 2]))
 
 
 def yaw_error(rot: np.ndarray, axis: np.ndarray) -> float:
@@ -721,7 +742,6 @@ class PullHandle(Skill):
         point = c.copy()
         point[:2] = c[:2] - u[:2] * 0.004  # the pads' centre a little behind the bar's middle
         point += u * 0.0
-        vertical = UP
         pointing = -u
         if self.phase == "start":
             if self.holds(ctx.p):
@@ -731,12 +751,21 @@ class PullHandle(Skill):
         if self.phase == "lift":  # rise clear of the scene before turning the hand level
             target = np.array([ctx.eef[0], ctx.eef[1], max(ctx.eef[2], hi[2] + 0.10)])
             if ctx.eef[2] > hi[2] + 0.05 or self.t_phase > 30:
-                self._set("align")
+                owner = ctx.p["objects"].get(a.get("owner"))
+                low = owner is not None and c[2] - float(owner["aabb"][0][2]) < LOW_HANDLE
+                self._set("hook-above" if low else "align")
+                self.vertical = level_finger_axis(ctx, pointing)
             return move(ctx, target, ctx.rot[:, 1], OPEN)
+        if self.phase.startswith("hook"):
+            return self._hook_step(ctx, a, u, lo, hi, c)
+        vertical = getattr(self, "vertical", UP)
         if self.phase == "align":  # in front of the handle, level, at its height
             front = point + u * 0.12
             err = np.linalg.norm(front - ctx.eef)
             rot_err = np.linalg.norm(Rotation.from_matrix(hand_rotation(vertical, pointing) @ ctx.rot.T).as_rotvec())
+            if ctx.q is not None and abs(float(ctx.q[6])) > WRIST_LIMIT - 0.05 and rot_err > 0.1 \
+                    and not getattr(self, "flipped", False):
+                self.vertical, self.flipped = -vertical, True  # the wrist ran into its stop: the other way round
             if (err < 0.01 and rot_err < 0.08) or self.t_phase > 90:
                 self._set("approach")
             target = front if rot_err < 0.5 else np.array([front[0], front[1], max(front[2], ctx.eef[2])]) + u * 0.05
@@ -776,6 +805,55 @@ class PullHandle(Skill):
                 return None if self.phase == "done" else move(ctx, ctx.eef, side, OPEN)
             target = np.array([ctx.eef[0], ctx.eef[1], max(ctx.eef[2], hi[2] + 0.08)])
             return move(ctx, target, side, OPEN, max_speed=0.5)
+        return None
+
+    def _hook_step(self, ctx, a, u, lo, hi, c):
+        """A handle too low for the level hand (a bottom drawer's, 4 cm above the table: the level hand is 21 cm
+        tall across its finger axis and its palm meets the table; from above, the drawer above's bar is in the
+        way and the 1.6 cm gap behind the bar is narrower than a finger). The closed fingers, in line with the
+        bar and pointing into the cabinet 60 degrees below level, are set on the bar's top just behind its
+        middle and pressed down while the hand draws back along the slide: the fingertips hold the bar by
+        friction and the drawer comes out with them (KITCHEN_SCENE1 bottom drawer: open in about 140 steps)."""
+        pointing = -u * np.cos(HOOK_PITCH) + DOWN * np.sin(HOOK_PITCH)
+        if getattr(self, "hook_axis", None) is None:  # of the two ways round, the one that turns the wrist less
+            side = np.array([-u[1], u[0], 0.0])
+            self.hook_axis = side if ctx.q is None or wrist_after(ctx, side, pointing) <= wrist_after(
+                ctx, -side, pointing) else -side
+        along = self.hook_axis
+        back = min(lo @ u, hi @ u)  # the bar's back face along the opening direction
+        grip = c.copy()
+        grip[:2] = c[:2] + u[:2] * (back - c @ u - 0.004)
+        grip[2] = hi[2] - 0.004
+        if self.phase == "hook-above":
+            target = grip + u * 0.06 + UP * 0.03
+            rot_err = np.linalg.norm(Rotation.from_matrix(hand_rotation(along, pointing) @ ctx.rot.T).as_rotvec())
+            if (np.linalg.norm(target - ctx.eef) < 0.01 and rot_err < 0.15) or self.t_phase > 80:
+                self._set("hook-in")
+            return move(ctx, target, along, CLOSE, pointing=pointing)
+        if self.phase == "hook-in":  # level, in over the bar (under the drawer above's bar)
+            target = grip + UP * 0.03
+            if np.linalg.norm(target - ctx.eef) < 0.006 or self.t_phase > 30:
+                self._set("hook-down")
+            return move(ctx, target, along, CLOSE, pointing=pointing, max_speed=0.5)
+        if self.phase == "hook-down":  # onto the bar: the fingertips come to rest on its top
+            if np.linalg.norm(grip - ctx.eef) < 0.006 or self.t_phase > 30:
+                self._set("hook-pull")
+            return move(ctx, grip, along, CLOSE, pointing=pointing, max_speed=0.5)
+        if self.phase == "hook-pull":
+            if self.holds(ctx.p):
+                self.hold_steps = getattr(self, "hold_steps", 0) + 1
+            if getattr(self, "hold_steps", 0) >= 4 or self.t_phase > 150:
+                self.hold_steps = 0
+                self._set("hook-retreat")
+            target = ctx.eef + u * 0.03
+            target[2] = grip[2] - 0.04  # press down: friction on the bar's top does the pulling
+            return move(ctx, target, along, CLOSE, pointing=pointing, max_speed=0.5)
+        if self.phase == "hook-retreat":  # up and back, still tilted (turned level here, the palm meets the table)
+            if self.t_phase > 10:
+                if not self.holds(ctx.p):
+                    self.attempts += 1
+                self._set("unlevel" if self.holds(ctx.p) or self.attempts >= MAX_ATTEMPTS else "lift")
+            return move(ctx, ctx.eef + u * 0.03 + UP * 0.06, along, CLOSE, pointing=pointing, max_speed=0.6)
         return None
 
 
