@@ -79,6 +79,7 @@ def plan_for(goal: list[list[str]], p: dict, preclose: bool = False) -> list[M.S
                 elif nudge:  # an explicit "open the drawer" of the goal: clear its sweep before it runs
                     first.insert(first.index(pull), nudge)
             middle.append(M.PickPlace(i, obj, dest, kind, preclose=preclose))
+            middle[-1].plan_topple(p)
         else:
             return None
     # the base of a stack goes to its place before anything is stacked onto it ("stack the right bowl on the

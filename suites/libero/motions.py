@@ -30,6 +30,7 @@ FAR_REACH = 0.70  # an object farther than this (m, horizontally) from the robot
 WRIST_LIMIT = 2.8973  # Panda joint 7's range is +-this
 LOW_HANDLE = 0.09  # a drawer handle lower than this (m) above its cabinet's base: the level hand does not fit
 HOOK_PITCH = np.radians(60.0)  # PullHandle on a low handle: the fingers point this far below level
+NUDGE_TILT = np.radians(45.0)  # Nudge next to an open drawer: fingers tipped back this far from vertical
 ELBOW_MARGIN = 0.35  # joint 4 this close (rad) to its limit: the OSC can stall (see ``move``)
 
 
@@ -240,6 +241,27 @@ class PickPlace(Skill):
         self.obj, self.dest, self.relation, self.preclose = obj, dest, relation, preclose
         self.offset = np.array([offset[0], offset[1], 0.0])  # where in the destination (several objects share it)
         self.grasp: dict[str, Any] = {}
+        self.topple: np.ndarray | None = None  # tip it over in the drawer, this way (``plan_topple``)
+
+    def plan_topple(self, p) -> None:
+        """In(a tall object, a drawer) where, standing, its origin would be above the region's top (LIBERO's In
+        tests the origin; KITCHEN_SCENE5's ketchup, 14.6 cm tall, stands 1.6 cm too high in the top drawer):
+        stand it near one end of the drawer's long side, then push its top over towards the other end so it
+        lies in the drawer."""
+        site = p["sites"].get(self.dest)
+        if self.relation != "in" or site is None or not site.get("joints"):
+            return
+        o = p["objects"][self.obj]
+        half = np.abs(site["xmat"]) @ site["size"]
+        standing = float(o["pos"][2] - o["aabb"][0][2])  # origin above the bottom, as it stands now
+        if site["pos"][2] - half[2] + standing < site["pos"][2] + half[2] - 0.005:
+            return
+        k = int(np.argmax(half[:2]))
+        t = np.zeros(3)
+        t[k] = 1.0
+        ohalf = 0.5 * float(o["aabb"][1][k] - o["aabb"][0][k])
+        self.topple = t
+        self.offset = self.offset - t * max(float(half[k]) - ohalf - 0.03, 0.0)
 
     def _step(self, ctx):
         self.q = ctx.q
@@ -275,7 +297,7 @@ class PickPlace(Skill):
             for shift in (0.02, 0.03, 0.04, 0.05, 0.06, 0.08):
                 for sign in (1.0, -1.0):
                     if not _hand_hits_open_drawer(p, point + sign * shift * a, axis):
-                        return Nudge(self.obj, c[:2] + sign * (shift + 0.01) * a[:2])
+                        return Nudge(self.obj, c[:2] + sign * (shift + 0.03) * a[:2])  # 2 cm to spare: the palm passes the handle
         b = np.array([-a[1], a[0], 0.0])
         need = 0.0
         for name, other in p["objects"].items():
@@ -571,15 +593,48 @@ class PickPlace(Skill):
             if self.t_phase >= 10:
                 self._set("retreat" if g.get("entry") is None else "back")
             return np.array([0, 0, 0, 0, 0, 0, OPEN], dtype=np.float64)
+        if self.phase.startswith("topple"):
+            return self._topple_step(p, eef, ctx)
         # retreat: up and away; if the goal is not met the object fell badly: try again
         if self.t_phase > 15:
             if self.holds(p):
                 self._set("done")
                 return None
+            if self.topple is not None and not g.get("toppled") and o["aabb"][1][2] - o["aabb"][0][2] > 0.08:
+                g["toppled"] = True  # standing in the drawer, too tall: push it over
+                self._set("topple-above")
+                return move(ctx, eef, g.get("axis", rot[:, 1]), CLOSE)
             self.grasp = {}
             self.attempts += 1
             self._set("align" if self.attempts < MAX_ATTEMPTS else "done")
         return move(ctx, eef + np.array([0, 0, 0.1]), g.get("axis", rot[:, 1]), OPEN)
+
+    def _topple_step(self, p, eef, ctx) -> np.ndarray:
+        """Push a tall object standing in a drawer over along ``self.topple``: closed fingers against its upper
+        part on the far side, moved through where it stands."""
+        o = p["objects"][self.obj]
+        lo, hi = o["aabb"]
+        c = (lo + hi) / 2
+        t = self.topple
+        side = same_way(np.array([-t[1], t[0], 0.0]), ctx.rot, ctx.q)
+        start = c - t * (0.5 * float((hi - lo) @ t) + 0.02)
+        start[2] = hi[2] - 0.03
+        if self.phase == "topple-above":
+            above = start + UP * 0.06
+            if np.linalg.norm(above - eef) < 0.01 or self.t_phase > 40:
+                self._set("topple-down")
+            return move(ctx, above, side, CLOSE)
+        if self.phase == "topple-down":
+            if np.linalg.norm(start - eef) < 0.008 or self.t_phase > 25:
+                self._set("topple-push")
+            return move(ctx, start, side, CLOSE, max_speed=0.6)
+        if self.phase == "topple-push":  # until it lies (its box lower than wide) or the push ran its course
+            if hi[2] - lo[2] < 0.6 * float(np.max(hi[:2] - lo[:2])) or self.t_phase > 30:
+                self._set("retreat")
+            target = eef + t * 0.03
+            target[2] = start[2]
+            return move(ctx, target, side, CLOSE, max_speed=0.5)
+        return move(ctx, eef, side, CLOSE)
 
     def _entry(self, p, eef) -> dict[str, Any] | None:
         """In(obj, a region under its fixture's roof, open on one side: a shelf's compartment): how to slide
@@ -1216,28 +1271,34 @@ class Nudge(PushObject):
             if self.holds(ctx.p):
                 self._set("done")
                 return None
+            # upright, the hand behind the object would come down on (or its arm against) an open drawer there
+            # (KITCHEN_SCENE10: the pudding 7 cm in front of the open top drawer): tip the fingers back, the hand
+            # leaning forward over the object, so the palm stays in front of the drawer
+            self.pointing = DOWN * np.cos(NUDGE_TILT) - d * np.sin(NUDGE_TILT) \
+                if any(_hand_hits_open_drawer(ctx.p, behind - d * k, side) for k in (0.0, 0.02, 0.04)) else DOWN
             self._set("align")
+        pointing = getattr(self, "pointing", DOWN)
         if self.phase == "align":
             above = behind.copy()
             above[2] = top + 0.05
             if np.linalg.norm((above - ctx.eef)[:2]) < 0.01 or self.t_phase > 60:
                 self._set("descend")
-            return move(ctx, above, side, CLOSE)
+            return move(ctx, above, side, CLOSE, pointing=pointing)
         if self.phase == "descend":
             if abs(ctx.eef[2] - z) < 0.008 or self.t_phase > 30:
                 self._set("push")
-            return move(ctx, behind, side, CLOSE, max_speed=0.7)
+            return move(ctx, behind, side, CLOSE, max_speed=0.7, pointing=pointing)
         if self.phase == "push":
             if self.holds(ctx.p) or self.t_phase > 40:
                 self._set("retreat")
             target = c - d * (half - 0.02)
             target[2] = z
-            return move(ctx, target, side, CLOSE, max_speed=0.5)
+            return move(ctx, target, side, CLOSE, max_speed=0.5, pointing=pointing)
         if self.phase == "retreat":
             if self.t_phase > 6:
                 self._set("done")
                 return None
-            return move(ctx, ctx.eef + np.array([0, 0, 0.1]) - d * 0.03, side, CLOSE)
+            return move(ctx, ctx.eef + np.array([0, 0, 0.1]) - d * 0.03, side, CLOSE, pointing=pointing)
         return None
 
 
