@@ -30,6 +30,7 @@ FAR_REACH = 0.70  # an object farther than this (m, horizontally) from the robot
 WRIST_LIMIT = 2.8973  # Panda joint 7's range is +-this
 LOW_HANDLE = 0.09  # a drawer handle lower than this (m) above its cabinet's base: the level hand does not fit
 HOOK_PITCH = np.radians(60.0)  # PullHandle on a low handle: the fingers point this far below level
+PALM_TOP = 0.125  # the top of the palm above the eef (m)
 NUDGE_TILT = np.radians(45.0)  # Nudge next to an open drawer: fingers tipped back this far from vertical
 ELBOW_MARGIN = 0.35  # joint 4 this close (rad) to its limit: the OSC can stall (see ``move``)
 
@@ -285,7 +286,7 @@ class PickPlace(Skill):
         o = p["objects"][self.obj]
         ext = o["local_aabb"][1] - o["local_aabb"][0]
         if min(ext[0], ext[1]) > MAX_OPENING:
-            return None
+            return self._away_from_drawer(p)
         point, axis = self._grasp_pose(p, rot)
         self.grasp = {}
         a = flat(axis)
@@ -322,6 +323,25 @@ class PickPlace(Skill):
         return Nudge(self.obj, c[:2] + a[:2] * need)
 
     # geometry
+    def _away_from_drawer(self, p) -> "Nudge | None":
+        """A wide object (a bowl, pinched at its rim) standing right in front of an open drawer, not under it: for
+        every rim grasp the forearm comes down on the drawer (KITCHEN_SCENE5: the bowl's rim 1.2 cm from the
+        open top drawer's handle; the gap behind it is under the handle, no place for a hand). Drag it 6 cm
+        straight out along the slide first, the fingertips inside it pressing its far rim (``Drag``)."""
+        o = p["objects"][self.obj]
+        olo, ohi = o["aabb"]
+        for art in p["articulations"].values():
+            if art["type"] != "slide" or abs(art["qpos"]) < 0.02 or "box" not in art or "open_dir" not in art:
+                continue
+            lo, hi = art["box"]
+            if lo[2] > ohi[2] + PALM_TOP or np.all(olo[:2] < hi[:2]) and np.all(ohi[:2] > lo[:2]):
+                continue  # far above it, or the object stands (half) under it: the plan shuts or works round it
+            if np.all(olo[:2] < hi[:2] + 0.03) and np.all(ohi[:2] > lo[:2] - 0.03):
+                u = flat(art["open_dir"])
+                c = (olo + ohi) / 2
+                return Drag(self.obj, c[:2] + u[:2] * 0.06)
+        return None
+
     def _grasp_pose(self, p, rot: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Grasp point (eef target) and finger axis for the object to pick."""
         o = p["objects"][self.obj]
@@ -1300,6 +1320,19 @@ class Nudge(PushObject):
                 return None
             return move(ctx, ctx.eef + np.array([0, 0, 0.1]) - d * 0.03, side, CLOSE, pointing=pointing)
         return None
+
+
+class Drag(Nudge):
+    """A ``Nudge`` done from the inside, as ``PushObject`` slides a plate: the closed fingertips lowered inside a
+    bowl near its rim on the goal's side, then moved towards the goal. For a bowl with no room beside it."""
+
+    name = "drag"
+    _step = PushObject._step
+
+    def _geometry(self, p):
+        # fingertips just above the bowl's floor: pressed onto it, they pin the bowl to the table
+        c, goal, d, half, z, top = super()._geometry(p)
+        return c, goal, d, half, max(z, top - 0.004), top
 
 
 def clear_drawer_sweep(p, joint: str, obj: str) -> Nudge | None:
