@@ -540,6 +540,11 @@ class PickPlace(Skill):
             if err > 0.03:  # on the way: stay above an open drawer in between
                 above = above.copy()
                 above[2] = max(above[2], travel_height(p, eef, above))
+            if ctx.q is not None and abs(float(ctx.q[6])) > WRIST_LIMIT - 0.05 and yaw_error(rot, g["axis"]) > 0.08 \
+                    and not g.get("flipped"):
+                # the wrist is at its stop short of the yaw (the OSC turns the hand mostly with joint 7, more
+                # than ``same_way`` reckons): the other way round (libero_10 0: stuck 80 steps at +2.90 rad)
+                g["axis"], g["flipped"] = -g["axis"], True
             if (err < 0.01 and yaw_error(rot, g["axis"]) < 0.08 and g["age"] > 4) or self.t_phase > 80:
                 self._set("preclose" if g.get("preclose") else "descend")
             return move(ctx, above, g["axis"], OPEN)
@@ -558,6 +563,7 @@ class PickPlace(Skill):
         if self.phase == "close":
             if self.t_phase >= 12:
                 g["offset"] = eef - obj_pos  # hand-to-object offset, kept while carrying
+                g["grip_height"] = float(eef[2] - o["aabb"][0][2])  # above its bottom, as it stood
                 self._set("lift")
             return move(ctx, g["point"], g["axis"], CLOSE, free_tilt=True)
         dest, clear = self._destination(p)
@@ -674,7 +680,11 @@ class PickPlace(Skill):
         # the fixture's open face along u: its box's, unless something sticks out in front of the opening (an
         # open door): then the region's near face, 1 cm out
         mouth = max(float(min(f["aabb"][0] @ u, f["aabb"][1] @ u)), float(c @ u - np.abs(u) @ half) - 0.01)
-        return {"u": u, "c": c, "mid": mid, "floor": float(c[2] - half[2]), "top": float(c[2] + half[2]),
+        # a shelf's bottom layer reaches below the table top in LIBERO's region boxes: the floor is the table there
+        table = min(float(b["aabb"][0][2]) for b in p["objects"].values() if not b["is_fixture"])
+        floor = max(float(c[2] - half[2]), min(table, float(c[2])))
+        on_table = bool(floor < table + 0.005)
+        return {"u": u, "c": c, "mid": mid, "floor": floor, "on_table": on_table, "top": float(c[2] + half[2]),
                 "reach": reach, "mouth": mouth, "fa": flat(np.cross(UP, u))}
 
     def _insert_step(self, p, eef, rot, ctx, e, lift_z) -> np.ndarray:
@@ -758,7 +768,12 @@ class PickPlace(Skill):
             g["lead"] = float(np.linalg.norm((pos - eef)[:2]) + 0.5 * min(ext[0], ext[1]))
         lateral = e["mid"] - (e["mid"] @ u) * u
         stage = lateral + u * (e["mouth"] - g["lead"] - 0.03)
+        # its underside just above the floor; where the floor is the table (no board's edge to pass over), the hand
+        # as high above it as above the table at the grasp: the pan, which tips about the fingers while it hangs
+        # from its handle, comes down on its low side and is set level by the table (libero_90 42)
         z = eef[2] - (float(o["aabb"][0][2]) - (e["floor"] + 0.012))
+        if e["on_table"]:
+            z = e["floor"] + g.get("grip_height", float(eef[2] - o["aabb"][0][2])) + 0.004
         if self.phase == "stage":
             target = np.array([stage[0], stage[1], lift_z])
             if (np.linalg.norm((target - eef)[:2]) < 0.015 and yaw_error(rot, fa) < 0.06) or self.t_phase > 80:
