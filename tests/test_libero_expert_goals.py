@@ -1,6 +1,8 @@
 """The LIBERO expert's goal families, one real short rollout each (physics only): open a drawer, push a plate,
 turn a stove knob, close and open a microwave's hinged door, a two-predicate goal (turn the stove on, then put the moka pot on it),
-and an object slid sideways into a roofed compartment (a book onto a shelf's layer, a mug into a microwave)."""
+an object slid sideways into a roofed compartment (a book onto a shelf's layer, a mug into a microwave), a
+bottom drawer's low handle, a bowl dragged clear of an open drawer, a bottle pushed over in a drawer, and a
+book laid flat and slid under a shelf."""
 from __future__ import annotations
 
 import importlib.util
@@ -56,7 +58,12 @@ def _rollout(env, spec):
     ("libero_90", 35, 0, ["PullDoor"]),  # open the microwave by its handle bar
     ("libero_90", 86, 0, ["PickPlace"]),  # a book into a shelf's compartment, slid in from its open side
     ("libero_10", 9, 0, ["PickPlace", "PushDoor"]),  # a mug into the open microwave, then shut its door
-], ids=["drawer", "push", "knob", "two-step", "door-close", "door-open", "shelf-side-entry", "microwave-in"])
+    ("libero_90", 6, 0, ["PullHandle"]),  # a bottom drawer: its handle too low for the level hand, hooked
+    ("libero_90", 29, 0, ["PickPlace"]),  # a bowl at an open drawer's front: dragged out from inside, then picked
+    ("libero_90", 32, 0, ["PickPlace"]),  # the ketchup, too tall standing in the drawer: stood, pushed over
+    ("libero_90", 89, 0, ["LayIn"]),  # a book under a shelf's 7 cm bottom layer: laid flat, slid in
+], ids=["drawer", "push", "knob", "two-step", "door-close", "door-open", "shelf-side-entry", "microwave-in",
+        "bottom-drawer", "drag-from-drawer", "topple-in-drawer", "lay-in-under-shelf"])
 def test_expert_goal_family(suite, env, split, task, k, skills):
     spec = _episode(suite, split, task, k)
     res, obs, planned = _rollout(env, spec)

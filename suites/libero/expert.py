@@ -8,7 +8,8 @@ check evaluates) into an ordered list of skills from ``motions.py``, one per pre
 * ``open`` / ``close`` of a hinged door (a microwave) -> ``PullDoor`` (by its handle bar) / ``PushDoor``;
 * ``turnon`` / ``turnoff`` of a stove -> ``TurnKnob`` on its knob joint;
 * ``on`` / ``in`` -> ``PickPlace``; ``on(x, region)`` of a table region for a flat object too wide to
-  grasp (a plate) -> ``PushObject``; ``in(x, drawer_region)`` with the drawer shut first opens it.
+  grasp (a plate) -> ``PushObject``; ``in(x, drawer_region)`` with the drawer shut first opens it;
+  ``in(x, a roofed region lower than x stands)`` (a book under a shelf's bottom board) -> ``LayIn``.
 
 Order: switch and open first, then the placements, then the closings (put the bowl in the drawer, then
 shut it); a drawer that nothing goes into is shut first (it may hang over the object to pick). Each skill runs until its own predicate holds (``privileged["goal_holds"]``) or it gives up; a
@@ -78,6 +79,9 @@ def plan_for(goal: list[list[str]], p: dict, preclose: bool = False) -> list[M.S
                     first.extend(([nudge] if nudge else []) + [M.PullHandle(None, joint)])
                 elif nudge:  # an explicit "open the drawer" of the goal: clear its sweep before it runs
                     first.insert(first.index(pull), nudge)
+            if kind == "in" and M.lays_in(p, obj, dest):
+                middle.append(M.LayIn(i, obj, dest))  # lay it down first: too tall to go in standing
+                continue
             middle.append(M.PickPlace(i, obj, dest, kind, preclose=preclose))
             middle[-1].plan_topple(p)
         else:

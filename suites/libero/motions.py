@@ -5,7 +5,9 @@ machine (``phase``) over privileged state: ``PickPlace`` (On / In: align, descen
 release), ``PullHandle`` (Open a drawer: grasp its handle with the hand level, pull along the slide),
 ``PushHandle`` (Close a drawer: push its handle home), ``TurnKnob`` (Turnon / Turnoff a stove: pinch the
 knob's bar and turn the wrist), ``PushObject`` (On a table region the object can slide to, e.g. "push the
-plate"), ``PushDoor`` / ``PullDoor`` (Close / Open a hinged door: a microwave's). ``step`` returns the next action, or None once the skill has finished (its predicate holds and the
+plate"), ``PushDoor`` / ``PullDoor`` (Close / Open a hinged door: a microwave's), ``LayIn`` (In a roofed
+region lower than the object stands: push it over, slide it in), ``Nudge`` / ``Drag`` (move an object a few
+cm out of the way, from outside / from inside it). ``step`` returns the next action, or None once the skill has finished (its predicate holds and the
 hand is clear, or it gave up). Every skill keeps its state on itself; the expert builds new ones per episode.
 """
 from __future__ import annotations
@@ -31,7 +33,8 @@ WRIST_LIMIT = 2.8973  # Panda joint 7's range is +-this
 LOW_HANDLE = 0.09  # a drawer handle lower than this (m) above its cabinet's base: the level hand does not fit
 HOOK_PITCH = np.radians(60.0)  # PullHandle on a low handle: the fingers point this far below level
 PALM_TOP = 0.125  # the top of the palm above the eef (m)
-NUDGE_TILT = np.radians(45.0)  # Nudge next to an open drawer: fingers tipped back this far from vertical
+NUDGE_TILT = np.radians(45.0)
+LAY_TILT = np.radians(60.0)  # LayIn's slide: the fingers tipped forward this far from vertical  # Nudge next to an open drawer: fingers tipped back this far from vertical
 ELBOW_MARGIN = 0.35  # joint 4 this close (rad) to its limit: the OSC can stall (see ``move``)
 
 
@@ -1335,6 +1338,108 @@ class Nudge(PushObject):
                 return None
             return move(ctx, ctx.eef + np.array([0, 0, 0.1]) - d * 0.03, side, CLOSE, pointing=pointing)
         return None
+
+
+class LayIn(Skill):
+    """In(a tall thin object, a roofed region lower than the object stands: a shelf's bottom layer, 7 cm under
+    its board, for a 12 cm book): push its top over towards the opening so it lies flat on the table, then
+    slide it in along the entry direction, the closed fingertips against its near end with the hand tipped
+    forward (fingertips ahead of the palm, which stays in front of the board)."""
+
+    name = "lay-in"
+
+    def __init__(self, goal_index, obj: str, dest: str):
+        super().__init__(goal_index)
+        self.obj, self.dest = obj, dest
+
+    def _step(self, ctx):
+        p = ctx.p
+        site = p["sites"][self.dest]
+        d = flat(np.asarray(site["side_entry"], dtype=np.float64))
+        o = p["objects"][self.obj]
+        lo, hi = o["aabb"]
+        c = (lo + hi) / 2
+        side = same_way(np.array([-d[1], d[0], 0.0]), ctx.rot, ctx.q)
+        near = min(float(q @ d[:2]) for q in ([lo[0], lo[1]], [lo[0], hi[1]], [hi[0], lo[1]], [hi[0], hi[1]]))
+        if self.phase == "start":
+            if self.holds(p):
+                self._set("done")
+                return None
+            lying = hi[2] - lo[2] < 0.6 * float(np.max(hi[:2] - lo[:2]))
+            self.floor = float(lo[2])
+            self._set("slide-above" if lying else "tip-above")
+        if self.phase.startswith("tip"):
+            start = c - d * (0.5 * float((hi - lo)[:2] @ np.abs(d[:2])) + 0.02)
+            start[2] = hi[2] - 0.03
+            if self.phase == "tip-above":
+                if np.linalg.norm(start + UP * 0.06 - ctx.eef) < 0.01 or self.t_phase > 50:
+                    self._set("tip-down")
+                return move(ctx, start + UP * 0.06, side, CLOSE)
+            if self.phase == "tip-down":
+                if np.linalg.norm(start - ctx.eef) < 0.008 or self.t_phase > 25:
+                    self._set("tip-push")
+                return move(ctx, start, side, CLOSE, max_speed=0.6)
+            if self.phase == "tip-push":
+                if hi[2] - lo[2] < 0.6 * float(np.max(hi[:2] - lo[:2])) or self.t_phase > 30:
+                    self._set("tip-back")
+                target = ctx.eef + d * 0.03
+                target[2] = start[2]
+                return move(ctx, target, side, CLOSE, max_speed=0.5)
+            if self.t_phase > 12:  # up, and let it settle
+                self._set("slide-above")
+            return move(ctx, ctx.eef + UP * 0.1 - d * 0.05, side, CLOSE, max_speed=0.5)
+        pointing = DOWN * np.cos(LAY_TILT) + d * np.sin(LAY_TILT)
+        behind = np.array([0.0, 0.0, self.floor + 0.012])
+        behind[:2] = c[:2] - d[:2] * (float(c[:2] @ d[:2]) - near + 0.02)
+        if self.phase == "slide-above":
+            above = behind + UP * 0.06
+            rot_err = np.linalg.norm(Rotation.from_matrix(hand_rotation(side, pointing) @ ctx.rot.T).as_rotvec())
+            if (np.linalg.norm(above - ctx.eef) < 0.01 and rot_err < 0.1) or self.t_phase > 80:
+                self._set("slide-down")
+            return move(ctx, above, side, CLOSE, pointing=pointing)
+        if self.phase == "slide-down":
+            if np.linalg.norm(behind - ctx.eef) < 0.008 or self.t_phase > 30:
+                self._set("slide-push")
+            return move(ctx, behind, side, CLOSE, max_speed=0.5, pointing=pointing)
+        if self.phase == "slide-push":
+            g = getattr(self, "hist", [])
+            g.append(float(ctx.eef @ d))
+            self.hist = g
+            stalled = len(g) > 10 and g[-1] - g[-10] < 0.003
+            if self.holds(p):
+                self.hold_steps = getattr(self, "hold_steps", 0) + 1
+            if getattr(self, "hold_steps", 0) >= 3 or stalled or self.t_phase > 150:
+                self.hist, self.hold_steps = [], 0
+                self._set("retreat")
+            target = ctx.eef + d * 0.04
+            target[2] = behind[2]
+            # in line with its middle across d, so it goes straight (the opening is 3 times its width)
+            off = c[:2] - ctx.eef[:2]
+            target[:2] += off - d[:2] * float(off @ d[:2])
+            return move(ctx, target, side, CLOSE, max_speed=0.5, pointing=pointing)
+        if self.phase == "retreat":
+            if self.t_phase > 12:
+                if self.holds(p):
+                    self._set("done")
+                    return None
+                self.attempts += 1
+                self._set("start" if self.attempts < MAX_ATTEMPTS else "done")
+            return move(ctx, ctx.eef - d * 0.05 + UP * 0.05, side, CLOSE, max_speed=0.6, pointing=pointing)
+        return None
+
+
+def lays_in(p, obj: str, dest: str) -> bool:
+    """Does In(obj, dest) need ``LayIn``: a roofed region entered from the side, lower than the object is tall,
+    the object thin enough to lie in it?"""
+    site = p["sites"].get(dest)
+    if site is None or site.get("side_entry") is None or obj not in p["objects"]:
+        return False
+    o = p["objects"][obj]
+    ext = o["local_aabb"][1] - o["local_aabb"][0]
+    half = np.abs(site["xmat"]) @ site["size"]
+    table = min(float(b["aabb"][0][2]) for b in p["objects"].values() if not b["is_fixture"])
+    room = float(site["pos"][2] + half[2]) - max(float(site["pos"][2] - half[2]), table)
+    return bool(ext[2] > room + 0.02 and min(ext[0], ext[1]) < room - 0.02 and "handle" not in o)
 
 
 class Drag(Nudge):
