@@ -1369,7 +1369,9 @@ class LayIn(Skill):
             self.floor = float(lo[2])
             self._set("slide-above" if lying else "tip-above")
         if self.phase.startswith("tip"):
-            start = c - d * (0.5 * float((hi - lo)[:2] @ np.abs(d[:2])) + 0.02)
+            # the palm (3.5 cm either side of the eef) comes down clear of the object's top edge: landing on it,
+            # it pushed a book over backwards
+            start = c - d * (0.5 * float((hi - lo)[:2] @ np.abs(d[:2])) + 0.04)
             start[2] = hi[2] - 0.03
             if self.phase == "tip-above":
                 if np.linalg.norm(start + UP * 0.06 - ctx.eef) < 0.01 or self.t_phase > 50:
@@ -1390,7 +1392,7 @@ class LayIn(Skill):
             return move(ctx, ctx.eef + UP * 0.1 - d * 0.05, side, CLOSE, max_speed=0.5)
         pointing = DOWN * np.cos(LAY_TILT) + d * np.sin(LAY_TILT)
         behind = np.array([0.0, 0.0, self.floor + 0.012])
-        behind[:2] = c[:2] - d[:2] * (float(c[:2] @ d[:2]) - near + 0.02)
+        behind[:2] = c[:2] - d[:2] * (float(c[:2] @ d[:2]) - near + 0.035)  # the tipped fingertips clear its end
         if self.phase == "slide-above":
             above = behind + UP * 0.06
             rot_err = np.linalg.norm(Rotation.from_matrix(hand_rotation(side, pointing) @ ctx.rot.T).as_rotvec())
