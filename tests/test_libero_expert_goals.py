@@ -61,7 +61,7 @@ def _rollout(env, spec):
     ("libero_90", 6, 0, ["PullHandle"]),  # a bottom drawer: its handle too low for the level hand, hooked
     ("libero_90", 29, 0, ["PickPlace"]),  # a bowl at an open drawer's front: dragged out from inside, then picked
     ("libero_90", 32, 0, ["PickPlace"]),  # the ketchup, too tall standing in the drawer: stood, pushed over
-    ("libero_90", 89, 0, ["LayIn"]),  # a book under a shelf's 7 cm bottom layer: laid flat, slid in
+    ("libero_90", 89, 2, ["LayIn"]),  # a book under a shelf's 7 cm bottom layer: laid flat, slid in
 ], ids=["drawer", "push", "knob", "two-step", "door-close", "door-open", "shelf-side-entry", "microwave-in",
         "bottom-drawer", "drag-from-drawer", "topple-in-drawer", "lay-in-under-shelf"])
 def test_expert_goal_family(suite, env, split, task, k, skills):

@@ -1391,7 +1391,7 @@ class LayIn(Skill):
                 self._set("slide-above")
             return move(ctx, ctx.eef + UP * 0.1 - d * 0.05, side, CLOSE, max_speed=0.5)
         pointing = DOWN * np.cos(LAY_TILT) + d * np.sin(LAY_TILT)
-        behind = np.array([0.0, 0.0, self.floor + 0.012])
+        behind = np.array([0.0, 0.0, self.floor + 0.024])  # the tipped palm's back edge clears the table
         behind[:2] = c[:2] - d[:2] * (float(c[:2] @ d[:2]) - near + 0.035)  # the tipped fingertips clear its end
         if self.phase == "slide-above":
             above = behind + UP * 0.06
