@@ -339,8 +339,11 @@ class PickPlace(Skill):
             lo, hi = art["box"]
             if lo[2] > ohi[2] + PALM_TOP or np.all(olo[:2] < hi[:2]) and np.all(ohi[:2] > lo[:2]):
                 continue  # far above it, or the object stands (half) under it: the plan shuts or works round it
-            if np.all(olo[:2] < hi[:2] + 0.03) and np.all(ohi[:2] > lo[:2] - 0.03):
-                u = flat(art["open_dir"])
+            u = flat(art["open_dir"])
+            k = int(np.argmax(np.abs(u[:2])))  # along the slide; 1 - k across it
+            across = min(ohi[1 - k], hi[1 - k]) - max(olo[1 - k], lo[1 - k])
+            gap = max(olo[k] - hi[k], lo[k] - ohi[k])
+            if across > 0.03 and gap < 0.03:  # in front of the drawer's face, not beside it (libero_goal 3)
                 c = (olo + ohi) / 2
                 return Drag(self.obj, c[:2] + u[:2] * 0.06)
         return None
