@@ -33,8 +33,8 @@ WRIST_LIMIT = 2.8973  # Panda joint 7's range is +-this
 LOW_HANDLE = 0.09  # a drawer handle lower than this (m) above its cabinet's base: the level hand does not fit
 HOOK_PITCH = np.radians(60.0)  # PullHandle on a low handle: the fingers point this far below level
 PALM_TOP = 0.125  # the top of the palm above the eef (m)
-NUDGE_TILT = np.radians(45.0)
-LAY_TILT = np.radians(60.0)  # LayIn's slide: the fingers tipped forward this far from vertical  # Nudge next to an open drawer: fingers tipped back this far from vertical
+NUDGE_TILT = np.radians(45.0)  # Nudge next to an open drawer: fingers tipped back this far from vertical
+LAY_TILT = np.radians(60.0)  # LayIn's slide: the fingers tipped forward this far from vertical
 ELBOW_MARGIN = 0.35  # joint 4 this close (rad) to its limit: the OSC can stall (see ``move``)
 
 
