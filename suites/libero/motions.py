@@ -7,8 +7,8 @@ release), ``PullHandle`` (Open a drawer: grasp its handle with the hand level, p
 knob's bar and turn the wrist), ``PushObject`` (On a table region the object can slide to, e.g. "push the
 plate"), ``PushDoor`` / ``PullDoor`` (Close / Open a hinged door: a microwave's), ``LayIn`` (In a roofed
 region lower than the object stands: push it over, slide it in), ``Nudge`` / ``Drag`` (move an object a few
-cm out of the way, from outside / from inside it). ``step`` returns the next action, or None once the skill has finished (its predicate holds and the
-hand is clear, or it gave up). Every skill keeps its state on itself; the expert builds new ones per episode.
+cm out of the way, from outside / from inside it). ``step`` returns the next action, or None once the skill has
+finished (its predicate holds and the hand is clear, or it gave up). Every skill keeps its state on itself; the expert builds new ones per episode.
 """
 from __future__ import annotations
 
@@ -301,7 +301,8 @@ class PickPlace(Skill):
             for shift in (0.02, 0.03, 0.04, 0.05, 0.06, 0.08):
                 for sign in (1.0, -1.0):
                     if not _hand_hits_open_drawer(p, point + sign * shift * a, axis):
-                        return Nudge(self.obj, c[:2] + sign * (shift + 0.03) * a[:2])  # 2 cm to spare: the palm passes the handle
+                        # 2 cm to spare: the grasp's palm then passes the drawer's handle
+                        return Nudge(self.obj, c[:2] + sign * (shift + 0.03) * a[:2])
         b = np.array([-a[1], a[0], 0.0])
         need = 0.0
         for name, other in p["objects"].items():
