@@ -8,7 +8,8 @@ knob's bar and turn the wrist), ``PushObject`` (On a table region the object can
 plate"), ``PushDoor`` / ``PullDoor`` (Close / Open a hinged door: a microwave's), ``LayIn`` (In a roofed
 region lower than the object stands: push it over, slide it in), ``Nudge`` / ``Drag`` (move an object a few
 cm out of the way, from outside / from inside it). ``step`` returns the next action, or None once the skill has
-finished (its predicate holds and the hand is clear, or it gave up). Every skill keeps its state on itself; the expert builds new ones per episode.
+finished (its predicate holds and the hand is clear, or it gave up). Every skill keeps its state on itself;
+the expert builds new ones per episode.
 """
 from __future__ import annotations
 
