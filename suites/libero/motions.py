@@ -588,6 +588,9 @@ class PickPlace(Skill):
             g["entry"] = self._entry(p, eef)
         if self.phase in ("lift", "carry", "lower", "stage", "level", "insert") \
                 and not self._holding(p, eef, ctx.finger_gap):
+            if self.holds(p):  # slipped from the fingers but landed where it should: let go, back off, finish
+                self._set("release")
+                return np.array([0, 0, 0, 0, 0, 0, OPEN], dtype=np.float64)
             return self._retry(ctx)
         if self.phase == "lift":
             target = np.array([eef[0], eef[1], lift_z]) if self.t_phase > 1 else g["point"] + [0, 0, 0.1]
