@@ -129,6 +129,20 @@ def test_cli_errors_are_clear(results_dir, capsys):
         assert words in capsys.readouterr().err
 
 
+def test_tasks_by_name_or_id():
+    from vla_bench.runner import select_episodes
+    from vla_bench.testing import ToySuite
+
+    suite = ToySuite()
+    names = suite.tasks("main")
+    by_id = select_episodes(suite, "main", tasks=["1", "3"])
+    by_name = select_episodes(suite, "main", tasks=[names[1], names[3]])
+    assert [e.episode_id for e in by_id] == [e.episode_id for e in by_name]
+    assert by_id and {e.task for e in by_id} == {names[1], names[3]}
+    with pytest.raises(VlaBenchError, match=f"unknown task\\(s\\) {len(names)} .*ids? 0..{len(names) - 1}"):
+        select_episodes(suite, "main", tasks=[str(len(names))])
+
+
 def test_list_episodes_json(capsys):
     assert main(["list", TOY, "--episodes", "--json"]) == 0
     eps = json.loads(capsys.readouterr().out)

@@ -20,7 +20,7 @@ def _add_eval(sub) -> None:
     p.add_argument("--policy-arg", action="append", default=[], metavar="KEY=VALUE", help="policy option")
     p.add_argument("--episodes", type=int, help="evaluate the first N episodes of the split (official order)")
     p.add_argument("--episodes-per-task", type=int, help="the first N episodes of every task")
-    p.add_argument("--task", action="append", dest="tasks", help="restrict to this task (repeatable)")
+    p.add_argument("--task", action="append", dest="tasks", help="restrict to this task: its name, or its id in the split's task list (repeatable)")
     p.add_argument("--workers", type=int, default=1, help="worker processes (0 = run in this process)")
     p.add_argument("--backend", default="local", choices=["local", "ray"], help="where workers run")
     p.add_argument("--ray-address", help="Ray cluster to join with --backend ray (auto, HOST:PORT; default: "

@@ -379,7 +379,7 @@ def add_record_parser(sub) -> None:
     p.add_argument("--out", required=True, help="dataset folder")
     p.add_argument("--episodes", type=int)
     p.add_argument("--episodes-per-task", type=int)
-    p.add_argument("--task", action="append", dest="tasks", help="only episodes of this task (repeatable)")
+    p.add_argument("--task", action="append", dest="tasks", help="only episodes of this task: its name or its id in the split's task list (repeatable)")
     p.add_argument("--subtask", action="append", dest="subtasks",
                    help="keep only the frames of this subtask (repeatable; default: all)")
     p.add_argument("--workers", type=int, default=1)

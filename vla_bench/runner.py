@@ -58,13 +58,16 @@ def select_episodes(suite, split: str, episodes: int | None = None, episodes_per
     """The official episode list of a split, narrowed to tasks, the first N per task, then the first N."""
     eps = suite.episodes(split)
     if tasks:
-        known = set(suite.tasks(split))
-        unknown = [t for t in tasks if t not in known]
+        names = list(suite.tasks(split))
+        # a task by name, or by its id: its place in the split's official task list (LIBERO's task ids)
+        wanted = {names[int(t)] if t not in names and t.isdigit() and int(t) < len(names) else t for t in tasks}
+        unknown = sorted(wanted - set(names))
         if unknown:
+            listing = ", ".join(f"{i} {n}" for i, n in enumerate(names))
             raise VlaBenchError(
-                f"unknown task(s) {', '.join(unknown)} in {suite.name}/{split}; known tasks: {', '.join(sorted(known))}"
+                f"unknown task(s) {', '.join(unknown)} in {suite.name}/{split} (give a name or an id "
+                f"0..{len(names) - 1}); known tasks: {listing}"
             )
-        wanted = set(tasks)
         eps = [e for e in eps if e.task in wanted]
     if episodes_per_task is not None:
         if episodes_per_task < 1:
