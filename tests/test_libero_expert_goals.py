@@ -1,8 +1,8 @@
 """The LIBERO expert's goal families, one real short rollout each (physics only): open a drawer, push a plate,
 turn a stove knob, close and open a microwave's hinged door, a two-predicate goal (turn the stove on, then put the moka pot on it),
 an object slid sideways into a roofed compartment (a book onto a shelf's layer, a mug into a microwave), a
-bottom drawer's low handle, a bowl dragged clear of an open drawer, a bottle pushed over in a drawer, and a
-book laid flat and slid under a shelf."""
+bottom drawer's low handle, a bowl dragged clear of an open drawer, a bottle pushed over in a drawer, a
+book laid flat and slid under a shelf, and a bowl that slipped from the fingers into its drawer."""
 from __future__ import annotations
 
 import importlib.util
@@ -62,8 +62,10 @@ def _rollout(env, spec):
     ("libero_90", 29, 0, ["PickPlace"]),  # a bowl at an open drawer's front: dragged out from inside, then picked
     ("libero_90", 32, 0, ["PickPlace"]),  # the ketchup, too tall standing in the drawer: stood, pushed over
     ("libero_90", 89, 2, ["LayIn"]),  # a book under a shelf's 7 cm bottom layer: laid flat, slid in
+    # the bowl slips from the fingers but lands in the drawer: let go and shut the drawer, not picked out again
+    ("libero_10", 3, 5, ["PickPlace", "PushHandle"]),
 ], ids=["drawer", "push", "knob", "two-step", "door-close", "door-open", "shelf-side-entry", "microwave-in",
-        "bottom-drawer", "drag-from-drawer", "topple-in-drawer", "lay-in-under-shelf"])
+        "bottom-drawer", "drag-from-drawer", "topple-in-drawer", "lay-in-under-shelf", "slipped-but-landed"])
 def test_expert_goal_family(suite, env, split, task, k, skills):
     spec = _episode(suite, split, task, k)
     res, obs, planned = _rollout(env, spec)
