@@ -143,6 +143,20 @@ def test_tasks_by_name_or_id():
         select_episodes(suite, "main", tasks=[str(len(names))])
 
 
+def test_task_id_and_name_are_one_selection(results_dir):
+    """A session given a task's id and one given its name record the same selection (the manifest keeps names)."""
+    from vla_bench.testing import ToySuite
+
+    name = ToySuite().tasks("main")[2]
+    base = ["eval", "--suite", TOY, "--policy", EXPERT, "--results-dir", str(results_dir), "--run-name", "t",
+            "--no-progress", "--episodes-per-task", "1"]
+    assert main(base + ["--task", "2"]) == 0
+    assert main(base + ["--task", name]) == 0
+    manifest = json.loads((results_dir / "t" / "manifest.json").read_text())
+    assert [s["tasks"] for s in manifest["selections"]] == [[name], [name]]
+    assert [r.task for r in records(results_dir / "t")] == [name]
+
+
 def test_list_episodes_json(capsys):
     assert main(["list", TOY, "--episodes", "--json"]) == 0
     eps = json.loads(capsys.readouterr().out)

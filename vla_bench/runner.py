@@ -53,21 +53,31 @@ class EvalConfig:
             self.policy_options = {**self.policy_options, "device": self.device}
 
 
+def task_names(suite, split: str, tasks: Iterable[str]) -> list[str]:
+    """``--task`` values as task names: each is a name, or an id (its index in the split's official task
+    list, as LIBERO numbers its tasks)."""
+    names = list(suite.tasks(split))
+    out, unknown = [], []
+    for t in tasks:
+        if t in names:
+            out.append(t)
+        elif t.isdigit() and int(t) < len(names):
+            out.append(names[int(t)])
+        else:
+            unknown.append(t)
+    if unknown:
+        listing = ", ".join(f"{i} {n}" for i, n in enumerate(names))
+        raise VlaBenchError(f"unknown task(s) {', '.join(unknown)} in {suite.name}/{split} (give a name or an id "
+                            f"0..{len(names) - 1}); known tasks: {listing}")
+    return out
+
+
 def select_episodes(suite, split: str, episodes: int | None = None, episodes_per_task: int | None = None,
                     tasks: Iterable[str] | None = None) -> list[EpisodeSpec]:
     """The official episode list of a split, narrowed to tasks, the first N per task, then the first N."""
     eps = suite.episodes(split)
     if tasks:
-        names = list(suite.tasks(split))
-        # a task by name, or by its id: its place in the split's official task list (LIBERO's task ids)
-        wanted = {names[int(t)] if t not in names and t.isdigit() and int(t) < len(names) else t for t in tasks}
-        unknown = sorted(wanted - set(names))
-        if unknown:
-            listing = ", ".join(f"{i} {n}" for i, n in enumerate(names))
-            raise VlaBenchError(
-                f"unknown task(s) {', '.join(unknown)} in {suite.name}/{split} (give a name or an id "
-                f"0..{len(names) - 1}); known tasks: {listing}"
-            )
+        wanted = set(task_names(suite, split, tasks))
         eps = [e for e in eps if e.task in wanted]
     if episodes_per_task is not None:
         if episodes_per_task < 1:
@@ -113,7 +123,9 @@ def prepare(cfg: EvalConfig):
         label = cfg.label or RANDOM_TINY_LABEL
     manifest = build_manifest(suite, cfg.suite, split, protocol, cfg.policy, cfg.policy_options, episodes,
                               selection={"episodes": cfg.episodes, "episodes_per_task": cfg.episodes_per_task,
-                                         "tasks": cfg.tasks}, label=label)
+                                         # names, not ids: sessions given either are the same selection
+                                         "tasks": task_names(suite, split, cfg.tasks) if cfg.tasks else cfg.tasks},
+                              label=label)
     if auto_warning:
         manifest["warnings"] = list(manifest.get("warnings", [])) + [auto_warning]
         if not cfg.label:

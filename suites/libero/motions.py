@@ -103,6 +103,11 @@ def wrist_after(ctx, axis: np.ndarray, pointing: np.ndarray) -> float:
     return abs(float(ctx.q[6]) + float(rv @ ctx.rot[:, 2]))
 
 
+def table_height(p) -> float:
+    """The table top: the lowest bottom of the movable objects (they all start on the table)."""
+    return min(float(b["aabb"][0][2]) for b in p["objects"].values() if not b["is_fixture"])
+
+
 def yaw_error(rot: np.ndarray, axis: np.ndarray) -> float:
     return abs(float(np.arctan2(np.cross(rot[:, 1], axis)[2], rot[:, 1] @ axis)))
 
@@ -138,6 +143,7 @@ class Skill:
         self.phase = "start"
         self.t_phase = 0
         self.attempts = 0
+        self.hold_steps = 0  # consecutive steps the predicate has held (a push stops after a few)
 
     def _set(self, phase: str) -> None:
         self.phase, self.t_phase = phase, 0
@@ -247,6 +253,9 @@ class PickPlace(Skill):
         self.offset = np.array([offset[0], offset[1], 0.0])  # where in the destination (several objects share it)
         self.grasp: dict[str, Any] = {}
         self.topple: np.ndarray | None = None  # tip it over in the drawer, this way (``plan_topple``)
+        self.made_room, self.high_grasp = False, False  # ``_make_room`` ran; take a tall thin object near its top
+        self.sub: Skill | None = None  # the nudge ``_make_room`` chose, run before the grasp
+        self.q: np.ndarray | None = None  # the arm's joints at the last step
 
     def plan_topple(self, p) -> None:
         """In(a tall object, a drawer) where, standing, its origin would be above the region's top (LIBERO's In
@@ -272,11 +281,11 @@ class PickPlace(Skill):
         self.q = ctx.q
         if self.phase == "start":
             self.grasp = {}
-            if not getattr(self, "made_room", False):
+            if not self.made_room:
                 self.made_room = True
                 self.sub = self._make_room(ctx.p, ctx.rot)
             self._set("align")
-        if getattr(self, "sub", None) is not None:
+        if self.sub is not None:
             action = self.sub.step(ctx)
             if action is not None:
                 return action
@@ -429,7 +438,7 @@ class PickPlace(Skill):
             axis = body[:, short]
             point = centre.copy()
             point[2] = max(lo[2] + 0.5 * height, hi[2] - 0.03) if height > 0.05 else lo[2] + 0.6 * height
-            if getattr(self, "high_grasp", False):
+            if self.high_grasp:
                 point[2] = hi[2] - 0.018
             width = float(extent[short])
             if extent[1 - short] < MAX_OPENING - 0.01 and _hand_hits_open_drawer(p, point, axis) \
@@ -439,7 +448,7 @@ class PickPlace(Skill):
                 self.grasp["preclose"] = PRECLOSE_STEPS - 1  # open fingertips would hit a neighbour: narrow them
         axis = np.array([axis[0], axis[1], 0.0])
         axis /= np.linalg.norm(axis) + 1e-9
-        return point, same_way(axis, rot, getattr(self, "q", None))
+        return point, same_way(axis, rot, self.q)
 
     def _crowded(self, p, centre, axis, z) -> bool:
         """Does something else stand where a fully open fingertip would come down, beside the object?"""
@@ -692,7 +701,7 @@ class PickPlace(Skill):
         # open door): then the region's near face, 1 cm out
         mouth = max(float(min(f["aabb"][0] @ u, f["aabb"][1] @ u)), float(c @ u - np.abs(u) @ half) - 0.01)
         # a shelf's bottom layer reaches below the table top in LIBERO's region boxes: the floor is the table there
-        table = min(float(b["aabb"][0][2]) for b in p["objects"].values() if not b["is_fixture"])
+        table = table_height(p)
         floor = max(float(c[2] - half[2]), min(table, float(c[2])))
         on_table = bool(floor < table + 0.005)
         return {"u": u, "c": c, "mid": mid, "floor": floor, "on_table": on_table, "top": float(c[2] + half[2]),
@@ -831,6 +840,9 @@ class PullHandle(Skill):
     def __init__(self, goal_index, joint: str):
         super().__init__(goal_index)
         self.joint = joint
+        self.vertical = UP  # the level hand's finger axis (``level_finger_axis``; flipped at the wrist's stop)
+        self.flipped = False
+        self.hook_axis: np.ndarray | None = None  # a low handle's finger axis, chosen once
 
     def _holds(self, p):
         return joint_state_holds(p["articulations"][self.joint], "open")
@@ -859,13 +871,13 @@ class PullHandle(Skill):
             return move(ctx, target, ctx.rot[:, 1], OPEN)
         if self.phase.startswith("hook"):
             return self._hook_step(ctx, a, u, lo, hi, c)
-        vertical = getattr(self, "vertical", UP)
+        vertical = self.vertical
         if self.phase == "align":  # in front of the handle, level, at its height
             front = point + u * 0.12
             err = np.linalg.norm(front - ctx.eef)
             rot_err = np.linalg.norm(Rotation.from_matrix(hand_rotation(vertical, pointing) @ ctx.rot.T).as_rotvec())
             if ctx.q is not None and abs(float(ctx.q[6])) > WRIST_LIMIT - 0.05 and rot_err > 0.1 \
-                    and not getattr(self, "flipped", False):
+                    and not self.flipped:
                 self.vertical, self.flipped = -vertical, True  # the wrist ran into its stop: the other way round
             if (err < 0.01 and rot_err < 0.08) or self.t_phase > 90:
                 self._set("approach")
@@ -916,7 +928,7 @@ class PullHandle(Skill):
         middle and pressed down while the hand draws back along the slide: the fingertips hold the bar by
         friction and the drawer comes out with them (KITCHEN_SCENE1 bottom drawer: open in about 140 steps)."""
         pointing = -u * np.cos(HOOK_PITCH) + DOWN * np.sin(HOOK_PITCH)
-        if getattr(self, "hook_axis", None) is None:  # of the two ways round, the one that turns the wrist less
+        if self.hook_axis is None:  # of the two ways round, the one that turns the wrist less
             side = np.array([-u[1], u[0], 0.0])
             self.hook_axis = side if ctx.q is None or wrist_after(ctx, side, pointing) <= wrist_after(
                 ctx, -side, pointing) else -side
@@ -942,8 +954,8 @@ class PullHandle(Skill):
             return move(ctx, grip, along, CLOSE, pointing=pointing, max_speed=0.5)
         if self.phase == "hook-pull":
             if self.holds(ctx.p):
-                self.hold_steps = getattr(self, "hold_steps", 0) + 1
-            if getattr(self, "hold_steps", 0) >= 4 or self.t_phase > 150:
+                self.hold_steps += 1
+            if self.hold_steps >= 4 or self.t_phase > 150:
                 self.hold_steps = 0
                 self._set("hook-retreat")
             target = ctx.eef + u * 0.03
@@ -997,8 +1009,8 @@ class PushHandle(Skill):
             return move(ctx, front, along, CLOSE, max_speed=0.6, pointing=tilt)
         if self.phase == "push":
             if self.holds(ctx.p) and self.t_phase > 3:
-                self.hold_steps = getattr(self, "hold_steps", 0) + 1
-            if getattr(self, "hold_steps", 0) >= 3 or self.t_phase > 80:
+                self.hold_steps += 1
+            if self.hold_steps >= 3 or self.t_phase > 80:
                 self._set("retreat")
             target = ctx.eef - u * 0.05
             target[2] = c[2]
@@ -1134,8 +1146,8 @@ class PushDoor(Skill):
             return move(ctx, behind(0.10), along, CLOSE, max_speed=0.6)
         if self.phase == "push":
             if self.holds(ctx.p):
-                self.hold_steps = getattr(self, "hold_steps", 0) + 1
-            if getattr(self, "hold_steps", 0) >= 3 or self.t_phase > 120:
+                self.hold_steps += 1
+            if self.hold_steps >= 3 or self.t_phase > 120:
                 self._set("retreat")
             # on the door's arc, pressing a little past the door's plane
             rel = ctx.eef - anchor
@@ -1291,6 +1303,8 @@ class Nudge(PushObject):
     def __init__(self, obj: str, goal_xy: np.ndarray):
         super().__init__(None, obj, "")
         self.goal_xy = np.asarray(goal_xy, dtype=np.float64)
+        self.pointing = DOWN  # the hand's pointing (tipped back beside an open drawer)
+        self.d0: np.ndarray | None = None  # the push direction at the first look (done once past the goal)
 
     def _holds(self, p):
         o = p["objects"][self.obj]
@@ -1303,7 +1317,7 @@ class Nudge(PushObject):
         c = (lo + hi) / 2
         goal = np.array([self.goal_xy[0], self.goal_xy[1], c[2]])
         d = flat(goal - c)
-        if not hasattr(self, "d0"):
+        if self.d0 is None:
             self.d0 = d[:2]
         half = 0.5 * float(min(hi[0] - lo[0], hi[1] - lo[1]))
         return c, goal, d, half, float(lo[2]) + 0.015, float(hi[2])
@@ -1323,7 +1337,7 @@ class Nudge(PushObject):
             self.pointing = DOWN * np.cos(NUDGE_TILT) - d * np.sin(NUDGE_TILT) \
                 if any(_hand_hits_open_drawer(ctx.p, behind - d * k, side) for k in (0.0, 0.02, 0.04)) else DOWN
             self._set("align")
-        pointing = getattr(self, "pointing", DOWN)
+        pointing = self.pointing
         if self.phase == "align":
             above = behind.copy()
             above[2] = top + 0.05
@@ -1359,6 +1373,8 @@ class LayIn(Skill):
     def __init__(self, goal_index, obj: str, dest: str):
         super().__init__(goal_index)
         self.obj, self.dest = obj, dest
+        self.floor = 0.0  # the table under it, at the start
+        self.hist: list[float] = []  # the hand's progress along the entry while sliding (stall check)
 
     def _step(self, ctx):
         p = ctx.p
@@ -1412,13 +1428,12 @@ class LayIn(Skill):
                 self._set("slide-push")
             return move(ctx, behind, side, CLOSE, max_speed=0.5, pointing=pointing)
         if self.phase == "slide-push":
-            g = getattr(self, "hist", [])
+            g = self.hist
             g.append(float(ctx.eef @ d))
-            self.hist = g
             stalled = len(g) > 10 and g[-1] - g[-10] < 0.003
             if self.holds(p):
-                self.hold_steps = getattr(self, "hold_steps", 0) + 1
-            if getattr(self, "hold_steps", 0) >= 3 or stalled or self.t_phase > 150:
+                self.hold_steps += 1
+            if self.hold_steps >= 3 or stalled or self.t_phase > 150:
                 self.hist, self.hold_steps = [], 0
                 self._set("retreat")
             target = ctx.eef + d * 0.04
@@ -1447,7 +1462,7 @@ def lays_in(p, obj: str, dest: str) -> bool:
     o = p["objects"][obj]
     ext = o["local_aabb"][1] - o["local_aabb"][0]
     half = np.abs(site["xmat"]) @ site["size"]
-    table = min(float(b["aabb"][0][2]) for b in p["objects"].values() if not b["is_fixture"])
+    table = table_height(p)
     room = float(site["pos"][2] + half[2]) - max(float(site["pos"][2] - half[2]), table)
     return bool(ext[2] > room + 0.02 and min(ext[0], ext[1]) < room - 0.02 and "handle" not in o)
 
