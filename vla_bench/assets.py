@@ -167,11 +167,11 @@ def save_checksum_cache() -> None:
         path.parent.mkdir(parents=True, exist_ok=True)
         merged = _read_cache_file(path)
         merged.update({k: _disk_cache()[k] for k in _DIRTY if k in _disk_cache()})
-        tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
-        tmp.write_text(json.dumps(merged, separators=(",", ":"), sort_keys=True))
-        os.replace(tmp, path)
+        from vla_bench.fileio import atomic_write
+
+        atomic_write(path, json.dumps(merged, separators=(",", ":"), sort_keys=True))
         _DIRTY.clear()
-    except OSError:
+    except (OSError, VlaBenchError):
         pass
 
 

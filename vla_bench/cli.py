@@ -44,12 +44,14 @@ def _add_eval(sub) -> None:
 
 
 def _cmd_eval(args) -> int:
+    from vla_bench import registry
     from vla_bench.registry import parse_options
     from vla_bench.runner import EvalConfig, evaluate
 
     cfg = EvalConfig(suite=args.suite, policy=args.policy, split=args.split,
                      suite_options=parse_options(args.suite_arg, "--suite-arg"),
-                     policy_options=parse_options(args.policy_arg, "--policy-arg"),
+                     policy_options=parse_options(args.policy_arg, "--policy-arg",
+                                                  registry.secret_options("policy", args.policy)),
                      episodes=args.episodes, episodes_per_task=args.episodes_per_task, tasks=args.tasks,
                      workers=args.workers, backend=args.backend, run_name=args.run_name,
                      results_dir=args.results_dir, video=args.video, retry_errors=args.retry_errors,
@@ -61,9 +63,15 @@ def _cmd_eval(args) -> int:
     if not args.no_report:
         from vla_bench.report import build_tables, load_runs, to_markdown, write_report
 
+        from vla_bench.fileio import WriteError
+
         runs = load_runs([run_dir])
         tables = build_tables(runs)
-        write_report(tables, run_dir, runs)
+        try:
+            write_report(tables, run_dir, runs)
+        except WriteError as exc:  # the episodes are saved: say so, and how to get the report
+            raise VlaBenchError(f"{exc}. The run is saved; write its report elsewhere with: vla-bench report "
+                                f"{run_dir} --out FOLDER") from None
         _eval_html(runs, run_dir)
         print(to_markdown(tables))
     return 0
@@ -85,7 +93,7 @@ def _cmd_report(args) -> int:
     runs = load_runs(args.runs)
     tables = build_tables(runs, reference=args.reference, ci=not args.no_ci)
     out = Path(args.out) if args.out else (Path(args.runs[0]) if len(args.runs) == 1 else Path("results/report"))
-    paths = write_report(tables, out, runs)
+    paths = write_report(tables, out, runs, claim=("report.html",) if args.format == "html" else ())
     if args.format == "html":
         from vla_bench.html_report import HtmlOptions, write_html
 

@@ -345,11 +345,10 @@ def _esc(x: Any) -> str:
 
 def write(c: Comparison, out_dir: Path) -> list[Path]:
     out_dir = output_folder(out_dir, "compare")
-    paths = [out_dir / "compare.md", out_dir / "compare.json", out_dir / "compare.html"]
-    paths[0].write_text(to_markdown(c))
-    paths[1].write_text(to_json(c))
-    paths[2].write_text(to_html(c), encoding="utf-8")
-    return paths
+    from vla_bench.fileio import write_outputs
+
+    return write_outputs(out_dir, {"compare.md": to_markdown(c), "compare.json": to_json(c),
+                                   "compare.html": to_html(c)}, "comparison")
 
 
 # ------------------------------------------------------------------------------------------ robustness
@@ -577,10 +576,10 @@ def robustness_json(r: Robustness) -> str:
 
 def write_robustness(r: Robustness, out_dir: Path) -> list[Path]:
     out_dir = output_folder(out_dir, "robustness")
-    paths = [out_dir / "robustness.md", out_dir / "robustness.json"]
-    paths[0].write_text(robustness_markdown(r))
-    paths[1].write_text(robustness_json(r))
-    return paths
+    from vla_bench.fileio import write_outputs
+
+    return write_outputs(out_dir, {"robustness.md": robustness_markdown(r), "robustness.json": robustness_json(r)},
+                         "robustness report")
 
 
 __all__ = ["Comparison", "compare_runs", "compare_paths", "check_comparable", "mcnemar_exact", "newcombe_paired",

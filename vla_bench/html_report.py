@@ -565,9 +565,9 @@ def write_html(runs: list[Run], out_path: Path, opts: HtmlOptions | None = None)
     out_path = Path(out_path)
     out_path.parent.mkdir(parents=True, exist_ok=True)
     doc, stats = build_html(runs, out_path, opts)
-    tmp = out_path.with_suffix(".html.tmp")
-    tmp.write_text(doc, encoding="utf-8")
-    os.replace(tmp, out_path)
+    from vla_bench.fileio import atomic_write
+
+    atomic_write(out_path, doc)
     return out_path, stats
 
 

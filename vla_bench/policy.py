@@ -25,7 +25,7 @@ from typing import Any, Protocol, runtime_checkable
 
 import numpy as np
 
-from vla_bench.types import ActionSpec, Configurable, EpisodeSpec, Observation, VlaBenchError, redact
+from vla_bench.types import ActionSpec, Configurable, EpisodeSpec, Observation, VlaBenchError, redact, secret_names
 
 _ids = itertools.count()
 
@@ -163,7 +163,7 @@ class PerSession(SessionPolicy):
 
     def config(self) -> dict[str, Any]:
         fn = getattr(self.inner, "config", None)
-        return redact(dict(fn())) if callable(fn) else {}
+        return redact(dict(fn()), secret_names(self.inner)) if callable(fn) else {}
 
     def close(self) -> None:
         fn = getattr(self.inner, "close", None)

@@ -59,11 +59,9 @@ def _resize(img: np.ndarray, size: int | None) -> np.ndarray:
 
 
 def _atomic_write(path: Path, write) -> None:
-    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
-    write(tmp)
-    with open(tmp, "rb") as f:
-        os.fsync(f.fileno())
-    os.replace(tmp, path)
+    from vla_bench.fileio import atomic_write
+
+    atomic_write(path, write)
 
 
 class RecordObserver:
@@ -130,11 +128,7 @@ class RecordObserver:
             for c in cams:
                 arrays[f"image:{c}"] = np.stack([f["images"][c] for f in keep])
 
-        def write(tmp: Path) -> None:
-            with open(tmp, "wb") as fh:
-                np.savez(fh, **arrays)
-
-        _atomic_write(staged, write)
+        _atomic_write(staged, lambda fh: np.savez(fh, **arrays))
         result.metrics["recorded_frames"] = len(keep)
 
 

@@ -211,16 +211,30 @@ def make_policy(name: str, **options: Any) -> Any:
     return policy
 
 
-def parse_options(items: list[str] | None, what: str = "option") -> dict[str, Any]:
+def secret_options(kind: str, name: str) -> frozenset[str]:
+    """The secret option names of a policy (``types.secret_names``); the common ones when it cannot be loaded."""
+    from vla_bench.types import secret_names
+
+    try:
+        return secret_names(resolve(kind, name))
+    except Exception:  # reported by whoever builds it
+        return secret_names()
+
+
+def parse_options(items: list[str] | None, what: str = "option",
+                  secrets: frozenset[str] | tuple[str, ...] | None = None) -> dict[str, Any]:
     """Parse ``key=value`` strings; values are read as YAML scalars (numbers, bools, lists).
 
-    Values that must stay strings do: secrets (``api_key=0123`` is not the octal 83) and digit strings with
-    a leading zero. A malformed list or map (``seed=[1,2``) is an error, not a string."""
+    Values that must stay strings do: secrets (``secrets``: names, default ``types.SECRET_OPTIONS``;
+    ``api_key=0123`` is not the octal 83) and digit strings with a leading zero. A malformed list or map
+    (``seed=[1,2``) is an error, not a string."""
     import re
 
     import yaml
 
-    from vla_bench.types import SECRET_NAME
+    from vla_bench.types import SECRET_OPTIONS
+
+    secret = set(SECRET_OPTIONS if secrets is None else secrets)
 
     out: dict[str, Any] = {}
     for item in items or []:
@@ -228,7 +242,7 @@ def parse_options(items: list[str] | None, what: str = "option") -> dict[str, An
         if not sep or not key:
             raise VlaBenchError(f"bad {what} {item!r}: write it as key=value")
         key = key.replace("-", "_")
-        if value == "" or SECRET_NAME.search(key) or re.fullmatch(r"[+-]?0[0-9_]+", value):
+        if value == "" or key in secret or re.fullmatch(r"[+-]?0[0-9_]+", value):
             out[key] = value
             continue
         try:

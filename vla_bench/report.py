@@ -18,6 +18,7 @@ import pandas as pd
 from vla_bench import registry
 from vla_bench.metrics import Rate, chain_metrics, flag_rate, per_task, success_rate
 from vla_bench.episode import INFRA_ERRORS
+from vla_bench.fileio import output_folder, write_outputs
 from vla_bench.store import load_run
 from vla_bench.suite import Column, ReportLayout, default_layout
 from vla_bench.suite import Table as TableLayout
@@ -395,22 +396,11 @@ def to_json(tables: list[Table], runs: list[Run] | None = None) -> str:
     return json.dumps(_clean(doc), indent=2, default=str, allow_nan=False)
 
 
-def output_folder(out_dir: str | Path, what: str) -> Path:
-    """The folder a command writes into, created; a clear error when a file stands there."""
-    out_dir = Path(out_dir)
-    if out_dir.exists() and not out_dir.is_dir():
-        raise VlaBenchError(f"{what} output {out_dir} is a file, not a folder; pass --out FOLDER")
-    out_dir.mkdir(parents=True, exist_ok=True)
-    return out_dir
-
-
-def write_report(tables: list[Table], out_dir: Path, runs: list[Run] | None = None) -> list[Path]:
+def write_report(tables: list[Table], out_dir: Path, runs: list[Run] | None = None,
+                 claim: tuple[str, ...] = ()) -> list[Path]:
+    """report.md, report.json and one csv per table, each written atomically; a file of that name that
+    vla-bench did not write is never overwritten (``claim``: names the caller writes next, e.g. report.html)."""
     out_dir = output_folder(out_dir, "report")
-    paths = [out_dir / "report.md", out_dir / "report.json"]
-    paths[0].write_text(to_markdown(tables))
-    paths[1].write_text(to_json(tables, runs))
-    for t in tables:
-        p = out_dir / f"{t.name}.csv"
-        t.frame.to_csv(p, index=False)
-        paths.append(p)
-    return paths
+    files = {"report.md": to_markdown(tables), "report.json": to_json(tables, runs)}
+    files.update({f"{t.name}.csv": t.frame.to_csv(index=False) for t in tables})
+    return write_outputs(out_dir, files, "report", claim)

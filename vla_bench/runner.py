@@ -113,6 +113,7 @@ def prepare(cfg: EvalConfig):
               f"{len(episodes)}", file=sys.stderr)
     protocol = suite.protocol(split)
     registry.check_options("policy", cfg.policy, cfg.policy_options)
+    secrets = registry.secret_options("policy", cfg.policy)
     label, auto_warning = cfg.label, None
     if cfg.policy == "udvla" and not cfg.policy_options.get("checkpoint"):
         auto_warning = (f"{cfg.label or RANDOM_TINY_LABEL}: UD-VLA without a checkpoint, i.e. a tiny randomly "
@@ -125,7 +126,7 @@ def prepare(cfg: EvalConfig):
                               selection={"episodes": cfg.episodes, "episodes_per_task": cfg.episodes_per_task,
                                          # names, not ids: sessions given either are the same selection
                                          "tasks": task_names(suite, split, cfg.tasks) if cfg.tasks else cfg.tasks},
-                              label=label)
+                              label=label, secrets=secrets)
     if auto_warning:
         manifest["warnings"] = list(manifest.get("warnings", [])) + [auto_warning]
         if not cfg.label:
@@ -175,8 +176,8 @@ def evaluate(cfg: EvalConfig, backend: Backend | None = None) -> Path:
 
     suite, split, episodes, protocol, manifest, run_dir = prepare(cfg)
     store = RunStore.open(run_dir, manifest)
-    _record_coverage(store, suite, split, episodes)
     try:
+        _record_coverage(store, suite, split, episodes)
         job = Job(suite=cfg.suite, suite_options=cfg.suite_options, policy=cfg.policy,
                   policy_options=cfg.policy_options,
                   reset_policy_each_subtask=protocol.reset_policy_each_subtask,

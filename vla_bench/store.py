@@ -34,7 +34,8 @@ from pathlib import Path
 from typing import Any
 
 from vla_bench import __version__
-from vla_bench.types import SECRET_NAME, EpisodeResult, VlaBenchError, redact, to_jsonable
+from vla_bench.fileio import WriteError, append_whole, atomic_write, write_error
+from vla_bench.types import SECRET_OPTIONS, EpisodeResult, VlaBenchError, redact, to_jsonable
 
 MANIFEST = "manifest.json"
 EPISODES = "episodes.jsonl"
@@ -75,18 +76,20 @@ def package_versions(names: tuple[str, ...] = (), missing: str | None = None) ->
 
 
 def build_manifest(suite, suite_ref: str, split: str, protocol, policy: str, policy_options: dict[str, Any],
-                   episodes: list, selection: dict[str, Any], label: str | None = None) -> dict[str, Any]:
-    """What a run records about itself before any episode runs (no simulator needed)."""
+                   episodes: list, selection: dict[str, Any], label: str | None = None,
+                   secrets: frozenset[str] | tuple[str, ...] = SECRET_OPTIONS) -> dict[str, Any]:
+    """What a run records about itself before any episode runs (no simulator needed). ``secrets``: the
+    policy's secret option names (``types.secret_names``), recorded as ``<set>`` and masked in the command line."""
     manifest = {
         "suite": suite.name, "suite_ref": suite_ref, "split": split, "suite_options": suite.options(),
-        "policy": policy, "policy_config": {"name": policy, "options": redact(policy_options)},
+        "policy": policy, "policy_config": {"name": policy, "options": redact(policy_options, secrets)},
         "protocol": protocol.to_dict(), "protocol_fingerprint": protocol.fingerprint(),
         "deviations": list(protocol.deviations), "warnings": list(protocol.warnings),
         "asset_checksums": dict(protocol.asset_checksums),
         "seeds": {e.episode_id: e.seed for e in episodes[:2000]},
         "episodes_requested": len(episodes), "selection": selection,
         "selections": [{**selection, "session": 1, "episodes_selected": len(episodes)}],
-        "packages": package_versions(tuple(suite.packages)), "sessions": [session_info()],
+        "packages": package_versions(tuple(suite.packages)), "sessions": [session_info(secrets)],
     }
     if label:
         manifest["label"] = label
@@ -94,16 +97,11 @@ def build_manifest(suite, suite_ref: str, split: str, protocol, policy: str, pol
 
 
 def _write_atomic(path: Path, text: str) -> None:
-    _write_atomic_bytes(path, text.encode())
+    atomic_write(path, text)
 
 
 def _write_atomic_bytes(path: Path, data: bytes) -> None:
-    tmp = path.with_suffix(path.suffix + ".tmp")
-    with open(tmp, "wb") as f:
-        f.write(data)
-        f.flush()
-        os.fsync(f.fileno())
-    os.replace(tmp, path)
+    atomic_write(path, data)
 
 
 class BadRecord(ValueError):
@@ -243,7 +241,10 @@ class RunStore:
             store._resume_manifest()
             store._write_manifest()
             store._quarantine()
-            store._fh = open(store.episodes_path, "a")
+            try:
+                store._fd = os.open(store.episodes_path, os.O_WRONLY | os.O_APPEND | os.O_CREAT, 0o666)
+            except OSError as exc:
+                raise write_error(exc, store.episodes_path) from None
         except BaseException:
             store._unlock()
             store._lockf = None
@@ -314,7 +315,12 @@ class RunStore:
             self._write_manifest()
 
     def _lock(self) -> None:
-        self._lockf = open(self.root / ".lock", "w")
+        try:
+            self._lockf = open(self.root / ".lock", "a")
+        except OSError as exc:
+            raise VlaBenchError(f"cannot write to the run directory {self.root}: {exc.strerror or exc}. "
+                                "Pass --results-dir FOLDER where you can write (or copy the run there "
+                                "to resume it).") from None
         try:
             fcntl.flock(self._lockf, fcntl.LOCK_EX | fcntl.LOCK_NB)
         except BlockingIOError:
@@ -339,13 +345,19 @@ class RunStore:
         if scan.torn:
             entries.append((len(scan.good) + len(scan.bad) + 1, "incomplete last line (a write cut by a crash)",
                             scan.torn))
-        with open(self.root / QUARANTINE, "a") as f:
-            for line, reason, raw in entries:
-                f.write(json.dumps({"line": line, "reason": reason, "quarantined": now, "session": session,
-                                    "text": raw.decode("utf-8", "backslashreplace")[:500],
-                                    "raw_base64": base64.b64encode(raw).decode()}) + "\n")
-            f.flush()
-            os.fsync(f.fileno())
+        qpath = self.root / QUARANTINE
+        text = "".join(json.dumps({"line": line, "reason": reason, "quarantined": now, "session": session,
+                                   "text": raw.decode("utf-8", "backslashreplace")[:500],
+                                   "raw_base64": base64.b64encode(raw).decode()}) + "\n"
+                       for line, reason, raw in entries)
+        try:
+            fd = os.open(qpath, os.O_WRONLY | os.O_APPEND | os.O_CREAT, 0o666)
+        except OSError as exc:
+            raise write_error(exc, qpath) from None
+        try:
+            append_whole(fd, text.encode(), qpath)
+        finally:
+            os.close(fd)
         _write_atomic_bytes(p, b"".join(scan.good))
         for b in scan.bad:
             print(f"vla-bench: warning: {p} line {b.line}: {b.reason}; moved to {QUARANTINE} (the episode it "
@@ -373,16 +385,28 @@ class RunStore:
         return read_results(self.episodes_path)
 
     def append(self, result: EpisodeResult) -> None:
-        self._fh.write(json.dumps(to_jsonable(result.to_dict())) + "\n")
-        self._fh.flush()
-        os.fsync(self._fh.fileno())
+        """One line, fsynced; a failed write (a full disk) leaves the file as it was before (no torn line)."""
+        line = (json.dumps(to_jsonable(result.to_dict())) + "\n").encode()
+        try:
+            append_whole(self._fd, line, self.episodes_path, "the run's results")
+        except WriteError as exc:
+            raise WriteError(f"{exc}. Every episode recorded before is saved; rerun the same command once there "
+                             "is space (or resume a copy of the run folder elsewhere) and the run goes on",
+                             exc.errno, exc.filename) from None
 
     def close(self) -> None:
-        if getattr(self, "_fh", None):
-            self._fh.close()
-            self._fh = None
+        """Never raises: everything recorded was fsynced by ``append``."""
+        if getattr(self, "_fd", None) is not None:
+            try:
+                os.close(self._fd)
+            except OSError:
+                pass
+            self._fd = None
         if getattr(self, "_lockf", None):
-            self._unlock()
+            try:
+                self._unlock()
+            except OSError:
+                pass
             self._lockf = None
 
 
@@ -489,13 +513,19 @@ def load_run(root: Path) -> tuple[dict[str, Any], list[EpisodeResult]]:
     return manifest, final_results(scan.records)
 
 
-def session_info() -> dict[str, Any]:
-    return {"started": datetime.datetime.now().isoformat(timespec="seconds"), "argv": redact_argv(sys.argv),
+def session_info(secrets: frozenset[str] | tuple[str, ...] = SECRET_OPTIONS) -> dict[str, Any]:
+    return {"started": datetime.datetime.now().isoformat(timespec="seconds"), "argv": redact_argv(sys.argv, secrets),
             "harness_version": __version__, "git_commit": git_commit(), "host": platform.node()}
 
 
-def redact_argv(argv: list[str]) -> list[str]:
-    """The command line with secret option values (``--policy-arg api_key=...``, ``--token X``) masked."""
+def redact_argv(argv: list[str], secrets: frozenset[str] | tuple[str, ...] = SECRET_OPTIONS) -> list[str]:
+    """The command line with the values of secret options (``secrets``: names, as in ``--policy-arg
+    api_key=...``, ``--api-key X``, ``--token=X``) masked."""
+    names = set(secrets)
+
+    def secret(key: str) -> bool:
+        return key.lstrip("-").replace("-", "_") in names
+
     out, hide_next = [], False
     for a in argv:
         if hide_next:
@@ -503,9 +533,9 @@ def redact_argv(argv: list[str]) -> list[str]:
             hide_next = False
             continue
         key, sep, _ = a.partition("=")
-        if sep and SECRET_NAME.search(key):
+        if sep and secret(key):
             out.append(f"{key}=<redacted>")
-        elif a.startswith("--") and SECRET_NAME.search(a) and not sep:
+        elif a.startswith("--") and not sep and secret(a):
             out.append(a)
             hide_next = True
         else:

@@ -10,7 +10,6 @@ import hashlib
 import inspect
 import json
 import math
-import re
 from dataclasses import dataclass, field
 from typing import Any, Literal
 
@@ -203,14 +202,25 @@ def to_jsonable(obj: Any) -> Any:
     return str(obj)
 
 
-# Option names that hold credentials: never written to disk or printed.
-SECRET_NAME = re.compile(r"(key|token|password|passwd|secret|credential)", re.IGNORECASE)
+# Options that are secrets whatever the policy: exact names, not a pattern (``image_keys`` is no secret). A
+# policy names its other secrets in its class attribute ``secret_options`` (e.g. ``("hub_pat",)``).
+SECRET_OPTIONS = ("api_key", "apikey", "token", "access_token", "auth_token", "hf_token", "password", "passwd",
+                  "secret", "client_secret", "credentials")
 
 
-def redact(options: dict[str, Any]) -> dict[str, Any]:
-    """The options with every secret-looking value replaced by a marker saying whether it was set."""
-    return {k: (("<set>" if v not in (None, "") else None) if SECRET_NAME.search(str(k)) else v)
-            for k, v in options.items()}
+def secret_names(policy: Any = None) -> frozenset[str]:
+    """The option names whose values are secrets for ``policy`` (a class or an object): ``SECRET_OPTIONS``
+    and the policy's own ``secret_options``."""
+    extra = getattr(policy, "secret_options", ()) or ()
+    if isinstance(extra, str):
+        extra = (extra,)
+    return frozenset(SECRET_OPTIONS) | {str(x).replace("-", "_") for x in extra}
+
+
+def redact(options: dict[str, Any], secrets: frozenset[str] | tuple[str, ...] = SECRET_OPTIONS) -> dict[str, Any]:
+    """The options with every secret's value (``secrets``: names) replaced by a marker saying whether it was set."""
+    names = set(secrets)
+    return {k: (("<set>" if v not in (None, "") else None) if str(k) in names else v) for k, v in options.items()}
 
 
 class Configurable:
@@ -251,8 +261,8 @@ class Configurable:
         cls.__init__ = recording_init  # type: ignore[method-assign]
 
     def options(self) -> dict[str, Any]:
-        """The constructor options as built (secrets redacted)."""
-        return redact(dict(getattr(self, "_options", {})))
+        """The constructor options as built (secrets redacted: ``secret_names``)."""
+        return redact(dict(getattr(self, "_options", {})), secret_names(self))
 
 
 @dataclass(frozen=True)

@@ -45,6 +45,7 @@ class RemoteUnavailable(RemotePolicyError):
 
 class RemotePolicy(BasePolicy):
     name = "remote"
+    secret_options = ("api_key",)  # recorded as <set>, masked on the command line
 
     def __init__(self, url: str = "ws://127.0.0.1:8000", api_key: str | None = None,
                  actions_per_call: int | None = None, image_size: int | list[int] | None = None,

@@ -541,9 +541,9 @@ class Ablation:
 
 def _write(path: Path, text: str) -> None:
     """Whole or not at all: a process per seed may write the same report at the same moment."""
-    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
-    tmp.write_text(text)
-    os.replace(tmp, path)
+    from vla_bench.fileio import atomic_write
+
+    atomic_write(path, text)
 
 
 def _finished(run: Path) -> int:

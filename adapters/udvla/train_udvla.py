@@ -182,9 +182,9 @@ def action_chunks(actions: np.ndarray, seg_end: np.ndarray, T: int) -> np.ndarra
 
 
 def _atomic_save(obj, path: Path) -> None:
-    tmp = path.with_name(f".{path.name}.tmp")
-    torch.save(obj, tmp)
-    os.replace(tmp, path)
+    from vla_bench.fileio import atomic_write
+
+    atomic_write(path, lambda f: torch.save(obj, f))
 
 
 def fit_vq(cfg: TrainConfig, images: dict[str, np.ndarray], log=print):

@@ -270,11 +270,11 @@ def official_sequences(num_sequences: int = NUM_SEQUENCES) -> tuple[tuple[dict, 
                                 "(NumPy's legacy RNG changed?); refusing to evaluate on different sequences")
         try:
             path.parent.mkdir(parents=True, exist_ok=True)
-            tmp = path.with_suffix(f".tmp{os.getpid()}")
-            tmp.write_text(json.dumps({"version": VERSION, "num_sequences": num_sequences,
-                                       "sha256": _sha(text), "lines": text.split("\n")}))
-            os.replace(tmp, path)
-        except OSError:
+            from vla_bench.fileio import atomic_write
+
+            atomic_write(path, json.dumps({"version": VERSION, "num_sequences": num_sequences,
+                                           "sha256": _sha(text), "lines": text.split("\n")}))
+        except (OSError, VlaBenchError):
             pass  # read-only home: regenerate next time
     out = []
     for line in text.split("\n"):

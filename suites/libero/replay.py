@@ -35,6 +35,8 @@ from typing import Any
 
 import numpy as np
 
+from vla_bench.types import VlaBenchError
+
 PLAN_FORMAT = 1  # bump when what a plan means changes
 _MEMO: dict[tuple, "ResetPlan"] = {}
 
@@ -182,18 +184,10 @@ def _load(path: Path, n: int) -> ResetPlan | None:
 
 def _save(path: Path, plan: ResetPlan) -> None:
     path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=path.stem, suffix=".tmp")
-    try:
-        with os.fdopen(fd, "wb") as f:
-            np.savez(f, keys=plan.keys, pos=plan.pos, has_gauss=plan.has_gauss, gauss=plan.gauss,
-                     loads=plan.loads, method=np.array(plan.method))
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, path)  # atomic: concurrent workers write the same bytes
-    except BaseException:
-        with contextlib.suppress(OSError):
-            os.unlink(tmp)
-        raise
+    from vla_bench.fileio import atomic_write
+
+    atomic_write(path, lambda f: np.savez(f, keys=plan.keys, pos=plan.pos, has_gauss=plan.has_gauss,  # concurrent
+                                          gauss=plan.gauss, loads=plan.loads, method=np.array(plan.method)))  # workers: same bytes
 
 
 def plan_for(split: str, task_id: int, seed: int, hard_reset: bool = True, *, method: str = "fast",
@@ -211,7 +205,7 @@ def plan_for(split: str, task_id: int, seed: int, hard_reset: bool = True, *, me
     plan = None if refresh else _load(path, n)
     if plan is None:
         plan = compute_plan(str(info.bddl_file), seed, n, hard_reset, method=method)
-        with contextlib.suppress(OSError):  # a read-only cache only costs the recomputation
+        with contextlib.suppress(OSError, VlaBenchError):  # a read-only cache only costs the recomputation
             _save(path, plan)
     _MEMO[memo_key] = plan
     return plan
