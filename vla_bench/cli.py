@@ -1,4 +1,4 @@
-"""`vla-bench`: eval, report, compare, list, assets, serve."""
+"""`vla-bench`: eval, report, compare, plan, list, assets, serve."""
 from __future__ import annotations
 
 import argparse
@@ -41,6 +41,10 @@ def _add_eval(sub) -> None:
     p.add_argument("--episode-timeout", type=float, help="fail an episode that runs longer (seconds)")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.add_argument("--no-report", action="store_true", help="do not print the results table at the end")
+    p.add_argument("--stop-when", action="append", default=[], metavar="RULE",
+                   help="stop early, anytime-valid (docs/statistics.md): halfwidth<W (the success interval is "
+                        "narrower than ±W), above:R / below:R (the rate is known to be above / below R), "
+                        "decided:R (either); repeatable: stop when any holds")
 
 
 def _cmd_eval(args) -> int:
@@ -58,6 +62,10 @@ def _cmd_eval(args) -> int:
                      episode_timeout=args.episode_timeout, progress=not args.no_progress, label=args.label,
                      policy_workers=args.policy_workers, max_batch=args.max_batch, max_wait_ms=args.max_wait_ms,
                      device=args.device, ray_address=args.ray_address)
+    if args.stop_when:
+        from vla_bench.stopping import parse_rule
+
+        cfg.stop_when = tuple(parse_rule(r).text for r in args.stop_when)  # a bad rule fails before any episode
     run_dir = evaluate(cfg)
     print(f"results: {run_dir}")
     if not args.no_report:
@@ -275,6 +283,9 @@ def build_parser() -> argparse.ArgumentParser:
                         "(maintainers, after an intended change of the pinned files)")
     p.add_argument("name", nargs="?")
     _add_serve(sub)
+    from vla_bench.plan import add_parser as add_plan_parser
+
+    add_plan_parser(sub)
     from vla_bench.record import add_record_parser
 
     add_record_parser(sub)
@@ -320,6 +331,14 @@ def _cmd_robustness(args) -> int:
 COMMANDS = {"eval": _cmd_eval, "report": _cmd_report, "list": _cmd_list, "assets": _cmd_assets,
             "serve": _cmd_serve, "compare": _cmd_compare, "robustness": _cmd_robustness, "record": lambda a: _record(a), "train": lambda a: _train(a),
             "ablate": lambda a: _ablate(a)}
+
+COMMANDS["plan"] = lambda a: _plan(a)
+
+
+def _plan(args) -> int:
+    from vla_bench.plan import cmd_plan
+
+    return cmd_plan(args)
 
 
 def _record(args) -> int:

@@ -15,7 +15,7 @@ from typing import Any
 
 import pandas as pd
 
-from vla_bench import registry
+from vla_bench import registry, stopping
 from vla_bench.metrics import Rate, chain_metrics, flag_rate, per_task, success_rate
 from vla_bench.episode import INFRA_ERRORS
 from vla_bench.fileio import output_folder, write_outputs
@@ -65,7 +65,8 @@ def load_runs(paths: list[str | Path]) -> list[Run]:
     runs = []
     for p in paths:
         manifest, results = load_run(Path(p))
-        runs.append(Run(Path(p), manifest, results))
+        # a run stopped by --stop-when counts only the episodes of the stopped prefix (vla_bench.stopping)
+        runs.append(Run(Path(p), manifest, stopping.counted(manifest, results)))
     return runs
 
 
@@ -243,8 +244,11 @@ def _run_notes(runs: list[Run]) -> list[str]:
         if lost:
             notes.append(f"{r.label} ({r.path.name}): {lost} episode(s) were lost to infrastructure (policy "
                          "service or node gone) and are not counted; rerun with --retry-errors")
+        stop = stopping.report_note(r.manifest, r.results, f"{r.label} ({r.path.name})")
+        if stop:
+            notes.append(stop)
         req = r.manifest.get("episodes_requested")
-        if req is not None and len(r.results) < req:
+        if req is not None and len(r.results) < req and not (r.manifest.get("early_stop") or {}).get("stopped"):
             notes.append(f"{r.label} ({r.path.name}): incomplete, {len(r.results)} of {req} episodes finished")
     return notes
 
@@ -369,7 +373,8 @@ def run_info(run: Run) -> dict[str, Any]:
             "successes": sum(bool(e.success) for e in run.results), "errors": len(errors),
             "error_reasons": dict(sorted(reasons.items(), key=lambda kv: -kv[1])),
             "videos": sum(e.video is not None for e in run.results),
-            "harness_version": sessions[-1].get("harness_version"), "git_commit": sessions[-1].get("git_commit")}
+            "harness_version": sessions[-1].get("harness_version"), "git_commit": sessions[-1].get("git_commit"),
+            "early_stop": stopping.summary(m, run.results)}
 
 
 def _table_meta(runs: list[Run]) -> dict[str, dict[str, Any]]:

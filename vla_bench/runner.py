@@ -12,7 +12,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Iterable
 
-from vla_bench import registry
+from vla_bench import registry, stopping
 from vla_bench.backends import Backend, make_backend
 from vla_bench.episode import INFRA_ERRORS, Job, retryable
 from vla_bench.suite import check_split
@@ -45,6 +45,7 @@ class EvalConfig:
     ray_address: str | None = None
     image_size: int | None = None  # env image size (None: the policy's, else the protocol's)
     observers: tuple[tuple[str, dict[str, Any]], ...] = ()  # ("module:Factory", kwargs), built in each worker
+    stop_when: tuple[str, ...] = ()  # --stop-when rules (vla_bench.stopping): stop when any holds
 
     def __post_init__(self) -> None:
         if self.policy_workers < 0:
@@ -193,6 +194,9 @@ def evaluate(cfg: EvalConfig, backend: Backend | None = None) -> Path:
             if r.error is None or not (cfg.retry_errors or retryable(r, job.max_attempts)):
                 done[r.episode_id] = r
         todo = [e for e in episodes if e.episode_id not in done]
+        monitor = stopping.start(store, cfg.stop_when, episodes, done)
+        if monitor is not None and monitor.stop_at is not None:
+            todo = []  # the finished prefix already satisfies the rule
         progress = _Progress(len(episodes), len(episodes) - len(todo),
                              [done[e.episode_id] for e in episodes if e.episode_id in done], cfg.progress,
                              suite.name)
@@ -205,12 +209,17 @@ def evaluate(cfg: EvalConfig, backend: Backend | None = None) -> Path:
             progress.update(result, final=final)
             if final:
                 guard.check(result)
+                if monitor is not None and monitor.add(result):
+                    raise stopping.Stop  # dispatch no more episodes
 
         try:
             if todo:
                 backend.run(job, todo, on_result, store.record_policy, attempts)
+        except stopping.Stop:
+            pass
         finally:
             progress.close()  # also on Ctrl-C/SIGTERM, so the message that follows starts on its own line
+            stopping.finish(store, monitor)
     finally:
         store.close()
     return run_dir
