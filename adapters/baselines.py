@@ -25,6 +25,7 @@ class RandomPolicy(SessionPolicy):
     """
 
     name = "random"
+    floor = "uniform random actions"  # the report marks floor rows with this
     cameras = ()  # needs no pixels: keeps random rollouts fast
 
     def __init__(self, seed: int = 0, chunk: int = 1, scale: float = 1.0):
@@ -51,6 +52,7 @@ class ZeroPolicy(SessionPolicy):
     """The no-op policy: zero motion, gripper held open. A floor for every success rate."""
 
     name = "zero"
+    floor = "the no-op (no motion, gripper open)"
     cameras = ()
 
     def act(self, session: Session, obs: Observation) -> np.ndarray:

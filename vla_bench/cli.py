@@ -21,6 +21,11 @@ def _add_eval(sub) -> None:
     p.add_argument("--episodes", type=int, help="evaluate the first N episodes of the split (official order)")
     p.add_argument("--episodes-per-task", type=int, help="the first N episodes of every task")
     p.add_argument("--task", action="append", dest="tasks", help="restrict to this task: its name, or its id in the split's task list (repeatable)")
+    from vla_bench.record import add_selection_arguments
+
+    add_selection_arguments(p)
+    p.add_argument("--allow-train-episodes", action="store_true",
+                   help="evaluate episodes the policy was trained on (refused by default; a deviation of the run)")
     p.add_argument("--workers", type=int, default=1, help="worker processes (0 = run in this process)")
     p.add_argument("--backend", default="local", choices=["local", "ray"], help="where workers run")
     p.add_argument("--ray-address", help="Ray cluster to join with --backend ray (auto, HOST:PORT; default: "
@@ -57,6 +62,8 @@ def _cmd_eval(args) -> int:
                      policy_options=parse_options(args.policy_arg, "--policy-arg",
                                                   registry.secret_options("policy", args.policy)),
                      episodes=args.episodes, episodes_per_task=args.episodes_per_task, tasks=args.tasks,
+                     episode_range=args.episode_range, episode_range_per_task=args.episode_range_per_task,
+                     episode_ids=args.episode_ids, allow_train_episodes=args.allow_train_episodes,
                      workers=args.workers, backend=args.backend, run_name=args.run_name,
                      results_dir=args.results_dir, video=args.video, retry_errors=args.retry_errors,
                      episode_timeout=args.episode_timeout, progress=not args.no_progress, label=args.label,

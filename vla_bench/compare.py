@@ -272,8 +272,13 @@ def notes(c: Comparison) -> list[str]:
     if ea or eb:
         out.append(f"Errored episodes count as failures: {ea} in A, {eb} in B among the compared ones.")
     devs = c.a.manifest.get("deviations") or []
-    if devs:
+    devs_b = c.b.manifest.get("deviations") or []
+    if devs and devs == devs_b:
         out.append("Both runs deviate from the official protocol in the same way: " + "; ".join(devs))
+    else:  # the same protocol, but a run's own deviation (e.g. episodes in its training data)
+        for name, d in ((la, devs), (lb, devs_b)):
+            if d:
+                out.append(f"{name} deviates from the official protocol: " + "; ".join(d))
     out.append("Per-task p-values are not adjusted for multiple comparisons. With few discordant pairs the "
                "Newcombe interval can exclude 0 while the exact McNemar p is above 0.05: the exact test is the "
                "conservative one.")

@@ -176,7 +176,8 @@ def describe(policy: SessionPolicy, name: str) -> dict[str, Any]:
     built = policy.inner if isinstance(policy, PerSession) else policy
     return {"name": name, "class": type(built).__name__, "options": policy.config(),
             "cameras": None if policy.cameras is None else list(policy.cameras),
-            "image_size": policy.image_size, "privileged": bool(policy.privileged)}
+            "image_size": policy.image_size, "privileged": bool(policy.privileged),
+            **({"floor": str(floor)} if (floor := getattr(built, "floor", None)) else {})}
 
 
 def as_policy(obj: Any, name: str) -> SessionPolicy:

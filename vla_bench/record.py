@@ -47,6 +47,7 @@ EPISODES_PATH = "meta/episodes/chunk-{chunk_index:03d}/file-{file_index:03d}.par
 TASKS_PATH = "meta/tasks.parquet"
 OBSERVER = "vla_bench.record:RecordObserver"
 KEEP = ("success", "all")
+SOURCE_KEY = "vla_bench"  # info.json: where the episodes came from (suite, split, fingerprint, episode ids)
 
 
 def _resize(img: np.ndarray, size: int | None) -> np.ndarray:
@@ -177,8 +178,11 @@ def _write_video(path: Path, frames: np.ndarray, fps: float) -> None:
 
 
 def build_dataset(root: Path, fps: float, robot_type: str = "", staged_dir: Path | None = None,
-                  episodes_jsonl: Path | None = None) -> dict[str, Any]:
-    """(Re)build the LeRobot v3.0 files of ``root`` from its staged episodes; returns info.json's dict."""
+                  episodes_jsonl: Path | None = None, source: dict[str, Any] | None = None) -> dict[str, Any]:
+    """(Re)build the LeRobot v3.0 files of ``root`` from its staged episodes; returns info.json's dict.
+
+    ``source`` (suite, split, suite options, protocol fingerprint, selection) is stored as info.json's
+    ``vla_bench`` entry with ``episode_ids``: the official ids of the episodes the dataset holds, in its order."""
     import pandas as pd
     import pyarrow as pa
     import pyarrow.parquet as pq
@@ -307,6 +311,8 @@ def build_dataset(root: Path, fps: float, robot_type: str = "", staged_dir: Path
             "total_frames": total, "total_tasks": len(tasks), "chunks_size": 1000, "data_files_size_in_mb": 100,
             "video_files_size_in_mb": 500, "fps": fps, "splits": {"train": f"0:{len(eps)}"},
             "data_path": DATA_PATH, "video_path": VIDEO_PATH, "features": features}
+    if source is not None:
+        info[SOURCE_KEY] = {**source, "episode_ids": [meta["episode_id"] for meta, _ in eps]}
     (build / "meta" / "info.json").write_text(json.dumps(info, indent=4))
     (build / "meta" / "stats.json").write_text(json.dumps(stats, indent=4))
     for name in ("data", "videos", "meta"):  # a kill here leaves the staged episodes: the next run rebuilds
@@ -330,6 +336,9 @@ class RecordConfig:
     episodes: int | None = None
     episodes_per_task: int | None = None
     tasks: list[str] | None = None
+    episode_range: str | None = None           # official indices A:B of the split
+    episode_range_per_task: str | None = None  # positions A:B within each task (e.g. LIBERO init states)
+    episode_ids: list[str] | None = None
     workers: int = 1
     image_size: int | None = 64
     keep: str = "success"
@@ -349,17 +358,44 @@ def record(cfg: RecordConfig) -> dict[str, Any]:
     ecfg = EvalConfig(suite=cfg.suite, policy=cfg.policy, split=cfg.split, suite_options=cfg.suite_options,
                       policy_options=cfg.policy_options, episodes=cfg.episodes,
                       episodes_per_task=cfg.episodes_per_task, tasks=cfg.tasks, workers=cfg.workers,
-                      run_name="run", results_dir=str(rec), progress=cfg.progress, label=f"record-{cfg.policy}",
+                      episode_range=cfg.episode_range, episode_range_per_task=cfg.episode_range_per_task,
+                      episode_ids=cfg.episode_ids, run_name="run", results_dir=str(rec), progress=cfg.progress, label=f"record-{cfg.policy}",
                       image_size=cfg.render_size,
                       observers=((OBSERVER, {"folder": str(staged.resolve()), "image_size": cfg.image_size,
                                              "keep": cfg.keep, "subtasks": cfg.subtasks,
                                              "cameras": cfg.cameras}),))
-    protocol = prepare(ecfg)[3]
+    suite, split, _, protocol, manifest, _ = prepare(ecfg)
     evaluate(ecfg)
-    info = build_dataset(root, float(protocol.control_hz), robot_type=cfg.suite)
+    source = {"suite": suite.name, "split": split, "suite_options": manifest["suite_options"],
+              "protocol_fingerprint": protocol.fingerprint(), "policy": cfg.policy, "dataset": str(root.resolve())}
+    info = build_dataset(root, float(protocol.control_hz), robot_type=cfg.suite, source=source)
     print(f"record: {info['total_episodes']} episodes, {info['total_frames']} frames, {info['total_tasks']} "
           f"tasks -> {root}", file=sys.stderr)
     return info
+
+
+def add_selection_arguments(p) -> None:
+    """The held-out selection options of ``eval`` and ``record`` (``runner.select_episodes``)."""
+    p.add_argument("--episode-range", metavar="START:STOP",
+                   help="episodes whose official index is in START..STOP-1 (e.g. CALVIN sequences 500:600)")
+    p.add_argument("--episode-range-per-task", metavar="START:STOP",
+                   help="episodes at positions START..STOP-1 within each task's official episodes (e.g. LIBERO "
+                        "init states 10:50 of every task)")
+    p.add_argument("--episode-ids", action="append", metavar="ID[,ID...]|@FILE",
+                   help="only these episode ids (as `vla-bench list SUITE --episodes` prints them); repeatable, "
+                        "@FILE reads one id per line")
+
+
+def dataset_source(root) -> dict[str, Any] | None:
+    """What a ``vla-bench record`` dataset says about its episodes (info.json's ``vla_bench`` entry: suite,
+    split, protocol fingerprint, ``episode_ids``); None for a dataset recorded elsewhere or before it was kept."""
+    path = Path(root) / "meta" / "info.json"
+    try:
+        info = json.loads(path.read_text())
+    except (OSError, ValueError):
+        return None
+    src = info.get(SOURCE_KEY) if isinstance(info, dict) else None
+    return dict(src) if isinstance(src, dict) and isinstance(src.get("episode_ids"), list) else None
 
 
 def add_record_parser(sub) -> None:
@@ -374,6 +410,7 @@ def add_record_parser(sub) -> None:
     p.add_argument("--episodes", type=int)
     p.add_argument("--episodes-per-task", type=int)
     p.add_argument("--task", action="append", dest="tasks", help="only episodes of this task: its name or its id in the split's task list (repeatable)")
+    add_selection_arguments(p)
     p.add_argument("--subtask", action="append", dest="subtasks",
                    help="keep only the frames of this subtask (repeatable; default: all)")
     p.add_argument("--workers", type=int, default=1)
@@ -394,7 +431,8 @@ def cmd_record(args) -> int:
         suite_options=parse_options(args.suite_arg, "--suite-arg"),
         policy_options=parse_options(args.policy_arg, "--policy-arg"), episodes=args.episodes,
         episodes_per_task=args.episodes_per_task, tasks=args.tasks, workers=args.workers,
-        image_size=args.image_size, keep=args.keep, subtasks=args.subtasks, cameras=args.cameras,
+        episode_range=args.episode_range, episode_range_per_task=args.episode_range_per_task,
+        episode_ids=args.episode_ids, image_size=args.image_size, keep=args.keep, subtasks=args.subtasks, cameras=args.cameras,
         render_size=args.render_size, progress=not args.no_progress))
     print(json.dumps({k: info[k] for k in ("total_episodes", "total_frames", "total_tasks", "fps")}))
     return 0

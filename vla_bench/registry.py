@@ -25,6 +25,9 @@ _BUILTIN_POLICIES: dict[str, str] = {
     "random": "vla_bench.adapters.baselines:RandomPolicy",
     "zero": "vla_bench.adapters.baselines:ZeroPolicy",
     "replay": "vla_bench.adapters.baselines:ReplayPolicy",
+    "constant": "vla_bench.adapters.floors:ConstantPolicy",
+    "mean-trajectory": "vla_bench.adapters.floors:MeanTrajectoryPolicy",
+    "blind": "vla_bench.adapters.floors:BlindPolicy",
     "calvin-expert": "vla_bench.suites.calvin.expert:CalvinExpertPolicy",
     "libero-expert": "vla_bench.suites.libero.expert:LiberoExpertPolicy",
     "simpler-expert": "vla_bench.suites.simpler.expert:SimplerExpertPolicy",
@@ -132,8 +135,14 @@ def _plural(kind: str) -> str:
 
 
 def check_options(kind: str, name: str, options: dict[str, Any]) -> None:
-    """Raise if ``name`` is unknown or does not take these options (without constructing anything heavy)."""
-    _check_signature(kind, name, resolve(kind, name), options)
+    """Raise if ``name`` is unknown or does not take these options (without constructing anything heavy). A
+    factory taking ``**options`` it forwards (e.g. ``blind``'s inner policy) may check them in a classmethod
+    ``check_options(options)``."""
+    factory = resolve(kind, name)
+    _check_signature(kind, name, factory, options)
+    hook = getattr(factory, "check_options", None)
+    if callable(hook):
+        hook(options)
 
 
 def _check_signature(kind: str, name: str, factory: Callable[..., Any], options: dict[str, Any]) -> None:

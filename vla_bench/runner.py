@@ -30,6 +30,10 @@ class EvalConfig:
     episodes_per_task: int | None = None
     tasks: list[str] | None = None
     workers: int = 1
+    episode_range: str | None = None           # "A:B": official indices A..B-1 of the split
+    episode_range_per_task: str | None = None  # "A:B": positions A..B-1 within each task (LIBERO init states)
+    episode_ids: list[str] | None = None       # these episode ids (official order kept)
+    allow_train_episodes: bool = False         # evaluate episodes the policy was trained on (a deviation)
     backend: str = "local"
     run_name: str | None = None
     results_dir: str = "results"
@@ -74,13 +78,54 @@ def task_names(suite, split: str, tasks: Iterable[str]) -> list[str]:
 
 
 def select_episodes(suite, split: str, episodes: int | None = None, episodes_per_task: int | None = None,
-                    tasks: Iterable[str] | None = None) -> list[EpisodeSpec]:
-    """The official episode list of a split, narrowed to tasks, the first N per task, then the first N."""
+                    tasks: Iterable[str] | None = None, episode_range: Any = None,
+                    episode_range_per_task: Any = None, episode_ids: Iterable[str] | None = None
+                    ) -> list[EpisodeSpec]:
+    """The official episode list of a split, narrowed to tasks, to the listed ids, to a range of official indices,
+    to a range of positions within each task, then the first N per task, then the first N. The order is always
+    the official one and the episodes keep their ids and seeds (a selection is a subset, not a new protocol)."""
     eps = suite.episodes(split)
     if tasks:
         wanted = set(task_names(suite, split, tasks))
         eps = [e for e in eps if e.task in wanted]
     if episodes_per_task is not None:
+def parse_range(text: Any, flag: str = "--episode-range") -> tuple[int, int | None]:
+    """``"A:B"`` (B excluded, as a Python slice), ``"A:"`` (to the end) or ``(A, B)`` as (A, B or None)."""
+    if isinstance(text, (list, tuple)) and len(text) == 2:
+        a, b = text
+    else:
+        a, sep, b = str(text).partition(":")
+        if not sep:
+            raise VlaBenchError(f"{flag} {text!r}: write it as START:STOP (STOP excluded, e.g. 10:50) or START:")
+    try:
+        a = int(a)
+        b = None if b in (None, "") else int(b)
+    except (TypeError, ValueError):
+        raise VlaBenchError(f"{flag} {text!r}: START and STOP must be whole numbers (e.g. 10:50)") from None
+    if a < 0 or (b is not None and b <= a):
+        raise VlaBenchError(f"{flag} {text!r}: needs 0 <= START < STOP")
+    return a, b
+
+
+def episode_id_list(items: Iterable[str] | None) -> list[str] | None:
+    """``--episode-ids`` values as one list: each is an id, a comma-separated list of ids, or ``@FILE`` (one id
+    per line, ``#`` comments)."""
+    if not items:
+        return None
+    out: list[str] = []
+    for item in items:
+        if str(item).startswith("@"):
+            path = Path(str(item)[1:])
+            try:
+                lines = path.read_text().splitlines()
+            except OSError as exc:
+                raise VlaBenchError(f"--episode-ids {item}: cannot read {path}: {exc.strerror or exc}") from None
+            out += [x.split("#", 1)[0].strip() for x in lines if x.split("#", 1)[0].strip()]
+        else:
+            out += [x.strip() for x in str(item).split(",") if x.strip()]
+    return list(dict.fromkeys(out))
+
+
         if episodes_per_task < 1:
             raise VlaBenchError(f"--episodes-per-task must be >= 1, got {episodes_per_task}")
         seen: dict[str, int] = {}
@@ -88,6 +133,30 @@ def select_episodes(suite, split: str, episodes: int | None = None, episodes_per
         for e in eps:
             if seen.get(e.task, 0) < episodes_per_task:
                 keep.append(e)
+    if episode_ids:
+        wanted_ids = list(episode_ids)
+        known = {e.episode_id for e in suite.episodes(split)}
+        unknown = [i for i in wanted_ids if i not in known]
+        if unknown:
+            raise VlaBenchError(f"--episode-ids: {len(unknown)} unknown id(s) in {suite.name}/{split}: "
+                                f"{', '.join(unknown[:5])}{' ...' if len(unknown) > 5 else ''} (`vla-bench list "
+                                f"{suite.name} --split {split} --episodes` lists them)")
+        keep_ids = set(wanted_ids)
+        eps = [e for e in eps if e.episode_id in keep_ids]
+    if episode_range is not None:
+        a, b = parse_range(episode_range)
+        eps = [e for e in eps if e.index >= a and (b is None or e.index < b)]
+    if episode_range_per_task is not None:
+        a, b = parse_range(episode_range_per_task, "--episode-range-per-task")
+        pos: dict[str, int] = {}
+        within = {}
+        for e in suite.episodes(split):  # the position of each episode within its task's official episodes
+            within[e.episode_id] = pos.get(e.task, 0)
+            pos[e.task] = within[e.episode_id] + 1
+        eps = [e for e in eps if within[e.episode_id] >= a and (b is None or within[e.episode_id] < b)]
+    if (episode_ids or episode_range is not None or episode_range_per_task is not None) and not eps:
+        raise VlaBenchError("the episode selection holds no episode of " f"{suite.name}/{split} (`vla-bench list "
+                            f"{suite.name} --split {split} --episodes` lists them with their indices)")
                 seen[e.task] = seen.get(e.task, 0) + 1
         eps = keep
     if episodes is not None:
@@ -107,7 +176,12 @@ def prepare(cfg: EvalConfig):
 
     suite = registry.make_suite(cfg.suite, **cfg.suite_options)
     split = check_split(suite, cfg.split)
-    episodes = select_episodes(suite, split, cfg.episodes, cfg.episodes_per_task, cfg.tasks)
+    episode_ids = episode_id_list(cfg.episode_ids)
+    rng = None if cfg.episode_range is None else "%d:%s" % _range_text(cfg.episode_range)
+    rng_task = (None if cfg.episode_range_per_task is None
+                else "%d:%s" % _range_text(cfg.episode_range_per_task, "--episode-range-per-task"))
+    episodes = select_episodes(suite, split, cfg.episodes, cfg.episodes_per_task, cfg.tasks, rng, rng_task,
+                               episode_ids)
     if cfg.episodes is not None and cfg.episodes > len(episodes):
         what = "the selected tasks have" if cfg.tasks or cfg.episodes_per_task else "the split has"
         print(f"vla-bench: note: --episodes {cfg.episodes}: {what} {len(episodes)} episodes; evaluating all "
@@ -126,7 +200,10 @@ def prepare(cfg: EvalConfig):
     manifest = build_manifest(suite, cfg.suite, split, protocol, cfg.policy, cfg.policy_options, episodes,
                               selection={"episodes": cfg.episodes, "episodes_per_task": cfg.episodes_per_task,
                                          # names, not ids: sessions given either are the same selection
-                                         "tasks": task_names(suite, split, cfg.tasks) if cfg.tasks else cfg.tasks},
+                                         "tasks": task_names(suite, split, cfg.tasks) if cfg.tasks else cfg.tasks,
+                                         **{k: v for k, v in (("episode_range", rng),
+                                                              ("episode_range_per_task", rng_task),
+                                                              ("episode_ids", episode_ids)) if v is not None}},
                               label=label, secrets=secrets)
     if auto_warning:
         manifest["warnings"] = list(manifest.get("warnings", [])) + [auto_warning]
@@ -137,7 +214,8 @@ def prepare(cfg: EvalConfig):
 
 
 RANDOM_TINY_LABEL = "udvla-random-tiny"
-_SELECTION_KEYS = ("episodes", "episodes_per_task", "tasks")
+_SELECTION_KEYS = ("episodes", "episodes_per_task", "tasks", "episode_range", "episode_range_per_task",
+                   "episode_ids")
 
 
 def _describe_selection(sel: dict[str, Any]) -> str:
@@ -157,6 +235,9 @@ def _record_coverage(store, suite, split: str, episodes: list[EpisodeSpec]) -> N
     ids = {e.episode_id for e in episodes}
     groups: dict[str, list] = {}
     for sel in selections:
+    trained = training_overlap(cfg.policy, cfg.policy_options, suite.name, split, episodes)
+    if trained is not None and trained[0] and not cfg.allow_train_episodes:
+        raise VlaBenchError(_overlap_refusal(trained, len(episodes)))
         groups.setdefault(_describe_selection(sel), []).append(sel.get("session", "?"))
     for sel in selections[:-1]:
         try:
@@ -165,6 +246,78 @@ def _record_coverage(store, suite, split: str, episodes: list[EpisodeSpec]) -> N
             pass  # a selection this suite no longer accepts: what it ran is in the results
     note = None
     if len(groups) > 1:
+def _range_text(value: Any, flag: str = "--episode-range") -> tuple[int, str]:
+    a, b = parse_range(value, flag)
+    return a, "" if b is None else str(b)
+
+
+# --------------------------------------------------------------------------------- training data vs evaluation
+
+TRAIN_OVERLAP = "in the training data: "  # the deviation an allowed overlap adds to the manifest starts so
+
+
+def training_episodes(policy: str, options: dict[str, Any]) -> dict[str, Any] | None:
+    """The episodes a policy was trained on, as its factory declares them without building the model: an
+    optional ``training_episodes(**options)`` (a classmethod or staticmethod) returning ``None`` or a dict with
+    ``suite``, ``split``, ``episode_ids`` and optionally ``protocol_fingerprint`` and ``dataset`` (what
+    ``vla-bench record`` writes into a dataset's meta/info.json and a trained checkpoint keeps)."""
+    hook = getattr(registry.resolve("policy", policy), "training_episodes", None)
+    if not callable(hook):
+        return None
+    info = hook(**options)
+    if info is None:
+        return None
+    if not isinstance(info, dict) or not isinstance(info.get("episode_ids"), (list, tuple)):
+        raise VlaBenchError(f"policy {policy!r}: training_episodes() must return None or a dict with a list "
+                            f"'episode_ids', got {type(info).__name__}")
+    return info
+
+
+def training_overlap(policy: str, options: dict[str, Any], suite: str, split: str,
+                     episodes: list[EpisodeSpec]) -> tuple[int, list[str], dict[str, Any]] | None:
+    """(how many, which) of ``episodes`` are in the policy's training data, and its description; None when the
+    policy declares none. Two episodes are the same when their suite, split and episode id are."""
+    info = training_episodes(policy, options)
+    if info is None:
+        return None
+    if info.get("suite") not in (None, suite) or info.get("split") not in (None, split):
+        return 0, [], info
+    seen = set(map(str, info["episode_ids"]))
+    hit = [e.episode_id for e in episodes if e.episode_id in seen]
+    return len(hit), hit, info
+
+
+def _training_source(info: dict[str, Any]) -> str:
+    what = f"dataset {info['dataset']}" if info.get("dataset") else "its training data"
+    return (f"{what} ({info.get('suite')}/{info.get('split')}, {len(info['episode_ids'])} episodes, protocol "
+            f"fingerprint {info.get('protocol_fingerprint') or '?'})")
+
+
+def _overlap_refusal(trained: tuple[int, list[str], dict[str, Any]], total: int) -> str:
+    n, hit, info = trained
+    some = ", ".join(hit[:6]) + (" ..." if len(hit) > 6 else "")
+    return (f"{n} of the {total} selected episodes are in the policy's training data, {_training_source(info)}: "
+            f"{some}. Evaluate held-out episodes (--episode-range, --episode-range-per-task, --episode-ids), or "
+            "pass --allow-train-episodes to evaluate them anyway (a deviation printed under every table).")
+
+
+def _record_training_overlap(store, cfg: EvalConfig, suite, split: str, episodes: list[EpisodeSpec]) -> None:
+    """An allowed overlap is a deviation of the run: how many of its episodes (this session's selection and
+    those it already holds) were in the training data."""
+    devs = [d for d in store.manifest.get("deviations", []) if not d.startswith(TRAIN_OVERLAP)]
+    covered = {e.episode_id: e for e in episodes}
+    held = {r.episode_id for r in store.records()} - set(covered)
+    if held:
+        covered.update({e.episode_id: e for e in suite.episodes(split) if e.episode_id in held})
+    trained = training_overlap(cfg.policy, cfg.policy_options, suite.name, split, list(covered.values()))
+    if trained is not None and trained[0]:
+        devs.append(f"{TRAIN_OVERLAP}{trained[0]} of {len(covered)} evaluated episodes were in the training data "
+                    f"of the policy, {_training_source(trained[2])} (--allow-train-episodes)")
+    if devs != store.manifest.get("deviations", []):
+        store.manifest["deviations"] = devs
+        store._write_manifest()
+
+
         note = (f"{COVERAGE_NOTE}{store.root.name} covers {len(ids)} episodes, the union of its sessions' "
                 "selections: " + "; ".join(f"{d} (session{'s' if len(v) > 1 else ''} {', '.join(map(str, v))})"
                                              for d, v in groups.items()))
@@ -174,6 +327,12 @@ def _record_coverage(store, suite, split: str, episodes: list[EpisodeSpec]) -> N
 def evaluate(cfg: EvalConfig, backend: Backend | None = None) -> Path:
     """Run (or resume) an evaluation; returns the run directory. Finished episodes are never rerun."""
     from vla_bench.store import RunStore, final_results
+    for key in ("episode_range", "episode_range_per_task"):
+        if sel.get(key) is not None:
+            parts.append(f"--{key.replace('_', '-')} {sel[key]}")
+    if sel.get("episode_ids"):
+        ids = sel["episode_ids"]
+        parts.append(f"--episode-ids {','.join(ids[:4])}{',...' if len(ids) > 4 else ''} ({len(ids)} ids)")
 
     suite, split, episodes, protocol, manifest, run_dir = prepare(cfg)
     store = RunStore.open(run_dir, manifest)
@@ -208,6 +367,7 @@ def evaluate(cfg: EvalConfig, backend: Backend | None = None) -> Path:
             final = not retryable(result, job.max_attempts)
             progress.update(result, final=final)
             if final:
+        _record_training_overlap(store, cfg, suite, split, episodes)
                 guard.check(result)
                 if monitor is not None and monitor.add(result):
                     raise stopping.Stop  # dispatch no more episodes

@@ -124,6 +124,9 @@ class EvalSelection:
     id_steps: list[int] | None = None  # ID image + action steps (default: steps, steps // 2, as train_report)
     episode_timeout: float | None = None
     policy_args: dict[str, Any] = field(default_factory=dict)  # more udvla options, the same for every cell
+    # the presets evaluate on initial states of the recording the models were trained on: allowed, and printed as
+    # a deviation under every table (False: the runner refuses them; select held-out episodes instead)
+    allow_train_episodes: bool = True
 
 
 @dataclass
@@ -431,6 +434,7 @@ class Ablation:
         evaluate(EvalConfig(suite=ev.suite, split=ev.split, policy=policy, suite_options=dict(ev.suite_args),
                             policy_options=options, episodes=ev.episodes, episodes_per_task=ev.episodes_per_task,
                             tasks=ev.tasks, workers=ev.workers, run_name=run_name,
+                            allow_train_episodes=ev.allow_train_episodes,
                             results_dir=str(self.out / "runs"), episode_timeout=ev.episode_timeout,
                             progress=self.progress, label=label))
         self.log(f"eval {run_name}: done in {time.time() - t0:.0f}s")

@@ -13,6 +13,7 @@ meaningless chunks.
 """
 from __future__ import annotations
 
+import json
 from dataclasses import replace
 from pathlib import Path
 from typing import Any
@@ -344,6 +345,21 @@ class UDVLAPolicy(BasePolicy):
         self.last_window = self.last_windows[-1]
         self.last_info = infos[-1] if len(infos) == 1 else {**infos[-1], "batch": len(infos), "per_sample": infos}
         return out
+
+    @classmethod
+    def training_episodes(cls, checkpoint: str | None = None, **_: Any) -> dict[str, Any] | None:
+        """The episodes a bundle trained by ``vla-bench train udvla`` saw (udvla.json -> policy.training_data:
+        suite, split, protocol fingerprint, episode ids); None for a released checkpoint or the tiny model.
+        Read without loading the model: the runner refuses to evaluate on them (``--allow-train-episodes``)."""
+        if not checkpoint:
+            return None
+        path = Path(checkpoint) / "udvla.json"
+        try:
+            meta = json.loads(path.read_text())
+        except (OSError, ValueError):
+            return None  # not a bundle (a released checkpoint), or unreadable: loading it says why
+        data = (meta.get("policy") or {}).get("training_data") if isinstance(meta, dict) else None
+        return data if isinstance(data, dict) and isinstance(data.get("episode_ids"), list) else None
 
     @staticmethod
     def act_many(policies: list["UDVLAPolicy"], observations: list[Observation]) -> list[np.ndarray]:

@@ -184,31 +184,22 @@ if __name__ == "__main__":
     raise SystemExit(main())
 
 
-class MidpointPolicy:
-    """Baseline: the action a failed FAST decode turns into (normalised zeros, unnormalised with the bundle's
-    q01/q99; gripper closed, as the policy's binarisation makes it), every step. Needs no camera."""
+from vla_bench.adapters.floors import ConstantPolicy  # noqa: E402
+
+
+class MidpointPolicy(ConstantPolicy):
+    """``--policy constant --policy-arg stat=midpoint`` with the q01/q99 of a bundle's own normaliser: the action a
+    failed FAST decode turns into (normalised zeros unnormalised; gripper closed, as the policy's binarisation makes
+    it), every step. Needs no camera. Kept for runs (``vla-bench ablate``'s ``baseline:midpoint``) that name it;
+    on a bundle's own dataset it is the same action as ``constant stat=midpoint data=DATASET``."""
 
     name = "udvla-midpoint"
-    cameras = ()
-    image_size = None
-    privileged = False
 
     def __init__(self, checkpoint: str):
         from vla_bench.adapters.udvla.normalize import ActionNormalizer
 
         meta = json.loads((Path(checkpoint) / "udvla.json").read_text())
         norm = ActionNormalizer.from_dict(meta["normalizer"])
-        self.action = norm.unnormalize(np.zeros(norm.dim))
-        self.action[-1] = -1.0
-
-    def reset(self, episode, action_spec) -> None:
-        self.action_spec = action_spec
-
-    def act(self, obs):
-        return self.action.copy()
-
-    def config(self) -> dict:
-        return {"action": self.action.tolist()}
-
-    def close(self) -> None:
-        pass
+        self.q01, self.q99 = norm.q01, norm.q99
+        self.lo, self.hi = norm.q01.copy(), norm.q99.copy()  # the gripper binarises to these
+        self.action = self._constant(None, "midpoint")

@@ -298,9 +298,26 @@ def prepare(cfg: TrainConfig, data: str, out: Path, log=print) -> dict[str, Any]
             raise VlaBenchError(f"holdout_episodes={cfg.holdout_episodes} leaves no episode to train on ({len(eps)})")
         n_train = int(np.searchsorted(fr.episode, eps[-cfg.holdout_episodes]))
     return {"n_train": n_train, "frames": fr, "seg_end": seg_end, "future": future, "normalizer": norm,
-            "fast": fast, "vq": vq,
+            "fast": fast, "vq": vq, "training_data": training_data(data, cfg, log),
             "codes": codes, "tokens": tokens, "layout": layout, "text": [instr[s] for s in fr.instruction],
             "max_tokens": max_tok}
+
+
+def training_data(data: str, cfg: TrainConfig, log=print) -> dict[str, Any] | None:
+    """What the checkpoint records about its data: the dataset's source (suite, split, protocol fingerprint and
+    the official ``episode_ids`` it holds, from meta/info.json), so that ``vla-bench eval`` can refuse them.
+    Every episode of the dataset counts, the held-out ones too (the normaliser, FAST and VQ saw them)."""
+    from vla_bench.record import dataset_source
+
+    src = dataset_source(data)
+    if src is None:
+        log(f"train: {data} records no episode ids (recorded before they were kept, or elsewhere): the checkpoint "
+            "cannot say which episodes it was trained on")
+        return None
+    src["dataset"] = str(Path(data).resolve())
+    if cfg.holdout_episodes:
+        src["backbone_holdout_ids"] = src["episode_ids"][-cfg.holdout_episodes:]
+    return src
 
 
 def make_samples(p: dict, idx) -> list:
@@ -328,7 +345,8 @@ def save_checkpoint(out: Path, backbone, p: dict, cfg: TrainConfig, step: int, l
 
     tmp = out / ".bundle.tmp"
     save_bundle(tmp, backbone, policy={"chunk": cfg.chunk, "trained_steps": step,
-                                       "train_config": dataclasses.asdict(cfg)},
+                                       "train_config": dataclasses.asdict(cfg),
+                                       "training_data": p.get("training_data")},
                 normalizer=p["normalizer"], fast=p["fast"], vq=p["vq"])
     for f in ("model.safetensors", "vq.safetensors"):
         os.replace(tmp / f, out / f)
