@@ -32,7 +32,7 @@ def machine() -> str:
 
 
 def _read(obs) -> None:
-    for img in obs.images.values():  # frames are rendered when read (suites/calvin/env.py CameraFrame)
+    for img in obs.images.values():  # frames are rendered when read (vla_bench.types.LazyImages)
         img.shape
 
 

@@ -86,6 +86,58 @@ def test_frames_match_the_bare_libero_loop_flipped(suite, spec):
         bare.close()
 
 
+def test_lazy_frames_equal_the_bare_loop_that_renders_every_step(suite, spec):
+    """Frames are rendered only when read (a chunk of k reads one in k): the frames read at steps 0, k, 2k equal
+    upstream's own loop, which renders both cameras at every step; the physics is identical; a frame read after
+    the env stepped on is an error; pickling (to a policy service) renders it into a plain dict."""
+    import pickle
+
+    from vla_bench.suites.libero import tasks as T
+    from vla_bench.suites.libero.runtime import import_libero_envs
+    from vla_bench.types import LazyImages
+
+    OffScreenRenderEnv = import_libero_envs()[0].OffScreenRenderEnv
+    small = make_suite("libero", image_size=96)
+    env = small.make_env(EnvConfig())
+    bare = OffScreenRenderEnv(bddl_file_name=str(T.task("libero_spatial", 0).bddl_file), camera_heights=96,
+                              camera_widths=96, camera_names=["agentview", "robot0_eye_in_hand"])
+    rng = np.random.default_rng(5)
+    actions = np.clip(rng.normal(0, 0.5, (21, 7)), -1, 1)
+    k = 10
+
+    def same(obs, raw, t):
+        for cam, name in (("agentview", "agentview_image"), ("wrist", "robot0_eye_in_hand_image")):
+            assert np.array_equal(obs.images[cam], raw[name][::-1, ::-1]), (t, cam)
+
+    try:
+        obs = env.reset(spec)
+        assert isinstance(obs.images, LazyImages) and obs.images.rendered == ()
+        bare.seed(0)
+        bare.reset()
+        raw = bare.set_init_state(T.init_states("libero_spatial", 0)[0])
+        for _ in range(10):
+            raw, _, _, _ = bare.step([0, 0, 0, 0, 0, 0, -1])
+        same(obs, raw, 0)
+        for t, a in enumerate(actions, start=1):
+            stale = obs
+            obs = env.step(a).obs
+            raw, _, _, _ = bare.step(a)
+            assert obs.images.rendered == ()  # nothing drawn until read
+            if t == 2:  # the frame of step 1, never read, after step 2
+                with pytest.raises(VlaBenchError, match="after the env stepped on"):
+                    stale.images["wrist"]
+            if t % k == 0:
+                same(obs, raw, t)
+        mine, theirs = env._env.env.sim.data, bare.env.sim.data
+        for field in ("qpos", "qvel", "qacc_warmstart", "act"):
+            assert np.array_equal(getattr(mine, field), getattr(theirs, field)), field
+        ship = pickle.loads(pickle.dumps(obs.images))
+        assert isinstance(ship, dict) and np.array_equal(ship["wrist"], raw["robot0_eye_in_hand_image"][::-1, ::-1])
+    finally:
+        env.close()
+        bare.close()
+
+
 def test_expert_solves_a_pick_and_place_task_and_limits_hold(suite, spec):
     env = suite.make_env(EnvConfig(cameras=(), privileged=True))
     policy = make_policy("libero-expert")

@@ -11,6 +11,7 @@ import inspect
 import json
 import math
 from dataclasses import dataclass, field
+from collections.abc import Mapping
 from typing import Any, Literal
 
 import numpy as np
@@ -22,6 +23,61 @@ class VlaBenchError(Exception):
 
 class ActionError(VlaBenchError):
     """A policy returned an action the suite cannot execute (wrong shape, NaN, inf, bad gripper value)."""
+
+
+class FrameClock:
+    """Counts an env's resets and steps, so a ``LazyImages`` knows when the world has moved on."""
+
+    __slots__ = ("tick",)
+
+    def __init__(self) -> None:
+        self.tick = 0
+
+    def advance(self) -> None:
+        self.tick += 1
+
+
+class LazyImages(Mapping):
+    """One step's camera images, rendered on first read.
+
+    Simulators render every camera at every control step, but a policy that acts in chunks of k actions reads
+    one frame in k (the runner executes a chunk without looking), and rendering is most of a step's CPU time.
+    A suite hands out this mapping instead of the images: ``render(name)`` makes camera ``name``'s frame as the
+    simulator would have at this step, and is called once per camera, on first read. A frame can be read only
+    until the env resets or steps again (``clock`` has moved on): reading it later is an error, not a wrong
+    image. Pickling (to a policy service or Ray) and deep-copying render every camera first."""
+
+    def __init__(self, names, render, clock: FrameClock, suite: str):
+        self._names = tuple(names)
+        self._render, self._clock, self._tick, self._suite = render, clock, clock.tick, suite
+        self._images: dict[str, np.ndarray] = {}  # rendered so far (a policy may read one camera only)
+
+    def __getitem__(self, key: str) -> np.ndarray:
+        if key not in self._images:
+            if key not in self._names:
+                raise KeyError(key)
+            if self._clock.tick != self._tick:
+                raise VlaBenchError(f"{self._suite} observation images were read after the env stepped on; "
+                                    "read obs.images (or keep a copy) before the next step")
+            self._images[key] = self._render(key)
+        return self._images[key]
+
+    def __iter__(self):
+        return iter(self._names)
+
+    def __len__(self) -> int:
+        return len(self._names)
+
+    @property
+    def rendered(self) -> tuple[str, ...]:
+        """The cameras rendered so far."""
+        return tuple(self._images)
+
+    def __reduce__(self):
+        return (dict, (dict(self),))
+
+    def __deepcopy__(self, memo):
+        return {k: v.copy() for k, v in self.items()}
 
 
 @dataclass(frozen=True)
@@ -72,20 +128,34 @@ class ActionSpec:
             row, col = map(int, np.argwhere(bad)[0])
             kind = "NaN" if math.isnan(arr[row, col]) else "inf"
             raise ActionError(f"policy returned {kind} in action {row} of the chunk, dimension {col}")
+        limit = ACTION_RANGE_FACTOR * np.maximum(1.0, np.maximum(np.abs(self.low), np.abs(self.high)))
+        wild = np.abs(arr) > limit
+        if wild.any():
+            row, col = map(int, np.argwhere(wild)[0])
+            raise ActionError(f"policy returned {arr[row, col]:.3g} in action {row} of the chunk, dimension {col}: "
+                              f"more than {ACTION_RANGE_FACTOR}x outside the action space [{self.low[col]:g}, "
+                              f"{self.high[col]:g}] (a bug, not an action; docs/protocols.md: action range)")
         return arr
+
+
+# An action entry beyond this many times its bound (at least 1) fails the episode like NaN does. Values in between
+# reach the simulator as the suite's upstream handles them (LIBERO's controller clips to [-1, 1]; CALVIN and
+# SimplerEnv do not clip): docs/protocols.md, "Action range".
+ACTION_RANGE_FACTOR = 100
 
 
 @dataclass
 class Observation:
     """What a policy sees at one step.
 
-    ``images``: camera name -> uint8 (H, W, 3). ``proprio``: the suite's proprioceptive vector.
+    ``images``: camera name -> uint8 (H, W, 3), a plain dict or a ``LazyImages`` (rendered when read, readable
+    until the env steps again). ``proprio``: the suite's proprioceptive vector.
     ``state``: named low-dimensional arrays (e.g. CALVIN ``robot_obs``/``scene_obs``).
     ``privileged``: simulator ground truth for scripted experts only; the runner fills it only for
     policies that declare ``privileged = True``, so learned policies never see it.
     """
 
-    images: dict[str, np.ndarray]
+    images: Mapping[str, np.ndarray]
     proprio: np.ndarray
     instruction: str
     state: dict[str, np.ndarray] = field(default_factory=dict)

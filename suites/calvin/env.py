@@ -12,7 +12,7 @@ next instruction). It ends at the first subtask that fails within ``max_steps`` 
 all 5 (``terminated``, ``success``).
 
 Observation: ``images`` {"rgb_static" 200x200x3, "rgb_gripper" 84x84x3} (only the cameras asked for; a
-``CameraFrame`` rendered on first read, readable until the next step, unless depth is asked for too),
+``LazyImages`` rendered on first read, readable until the next step, unless depth is asked for too),
 ``proprio`` = robot_obs (15), ``state`` {"robot_obs", "scene_obs"}, ``depth`` {"depth_static", ...} when
 asked for. With ``EnvConfig(privileged=True)``, ``obs.privileged`` holds (for scripted experts only):
   robot_obs, scene_obs, info (the full upstream info dict: block poses/velocities/contacts, door, button,
@@ -28,15 +28,14 @@ The env object also exposes ``sim`` (``CalvinSim``: ``tcp_pose()``, ``target_pos
 """
 from __future__ import annotations
 
-from collections.abc import Mapping
-
 import numpy as np
 
 from vla_bench.suite import EnvConfig
 from vla_bench.suites.calvin import oracle, sequences
 from vla_bench.suites.calvin.protocol import ABSOLUTE_SPEC, EP_LEN, RELATIVE_SPEC
 from vla_bench.suites.calvin.sim import CAMERAS, CalvinSim
-from vla_bench.types import ActionError, EpisodeSpec, Observation, StepResult, SubtaskResult, VlaBenchError
+from vla_bench.types import (ActionError, EpisodeSpec, FrameClock, LazyImages, Observation, StepResult, SubtaskResult,
+                             VlaBenchError)
 
 
 def camera_names(cameras) -> tuple[str, ...]:
@@ -74,42 +73,6 @@ def init_obs(init_state) -> tuple[np.ndarray, np.ndarray]:
                         f"{sorted(init_state)}")
 
 
-class CameraFrame(Mapping):
-    """One step's camera images, rendered on first read.
-
-    CALVIN renders every camera at every one of its 30 Hz steps, but a policy that acts in chunks of k actions
-    reads one frame in k (the runner executes a chunk without looking). Rendering does not touch the physics,
-    so skipping the frames nobody reads changes no result; it is most of an episode's CPU time. A frame can be
-    read only until the env steps again (the world has moved on); reading it later is an error, not a wrong
-    image. Pickling (to a policy service or Ray) and copying render it first."""
-
-    def __init__(self, env: "CalvinEpisodeEnv", tick: int):
-        self._env, self._tick = env, tick
-        self._images: dict[str, np.ndarray] = {}  # rendered so far (a policy may read one camera only)
-
-    def __getitem__(self, key: str) -> np.ndarray:
-        if key not in self._images:
-            if not key.startswith("rgb_") or key[4:] not in self._env.cameras:
-                raise KeyError(key)
-            if self._env._tick != self._tick:
-                raise VlaBenchError("CALVIN observation images were read after the env stepped on; read "
-                                    "obs.images (or keep a copy) before the next step")
-            self._images[key] = self._env.sim.render(key[4:])[0]
-        return self._images[key]
-
-    def __iter__(self):
-        return iter(f"rgb_{c}" for c in self._env.cameras)
-
-    def __len__(self) -> int:
-        return len(self._env.cameras)
-
-    def __reduce__(self):
-        return (dict, (dict(self),))
-
-    def __deepcopy__(self, memo):
-        return {k: v.copy() for k, v in self.items()}
-
-
 class CalvinEpisodeEnv:
     def __init__(self, config: EnvConfig = EnvConfig(), scene: str = "D", action_mode: str = "relative",
                  renderer: str = "tiny", fresh_physics: bool = True):
@@ -122,7 +85,9 @@ class CalvinEpisodeEnv:
                              fresh_physics=fresh_physics)
         self.tasks = oracle.load_tasks()
         self.episode: EpisodeSpec | None = None
-        self._tick = 0  # counts resets and steps: a CameraFrame is readable only at its own tick
+        # counts resets and steps: a frame is readable only at its own tick. CALVIN renders every camera at every
+        # 30 Hz step; rendering does not touch the physics, so frames nobody reads are skipped (core LazyImages).
+        self._clock = FrameClock()
         # depth is rendered with the images, so only an image-only observation is rendered lazily
         self._lazy = bool(self.cameras) and not config.depth
 
@@ -144,7 +109,7 @@ class CalvinEpisodeEnv:
         self.index, self.subtask_step, self.total_steps = 0, 0, 0
         self.results: list[SubtaskResult] = []
         self.done = False
-        self._tick += 1
+        self._clock.advance()
         obs = self.sim.reset(robot_obs, scene_obs, render=not self._lazy)
         self._info = self.sim.get_info()
         self.start_info = self._info
@@ -160,7 +125,7 @@ class CalvinEpisodeEnv:
             self.sim.apply_action(a)
         else:
             self.sim.apply_action((a[:3], a[3:6], a[6]))
-        self._tick += 1
+        self._clock.advance()
         raw = self.sim.step_physics(render=bool(self.cameras) and not self._lazy)
         self._info = info = self.sim.get_info()
         self.subtask_step += 1
@@ -205,9 +170,12 @@ class CalvinEpisodeEnv:
         self.sim.close()
 
     # ------------------------------------------------------------------ helpers
+    def _render(self, key: str):
+        return self.sim.render(key[4:])[0]
+
     def _observation(self, raw: dict) -> Observation:
         i = min(self.index, len(self.subtasks) - 1)
-        images = (CameraFrame(self, self._tick) if self._lazy
+        images = (LazyImages([f"rgb_{c}" for c in self.cameras], self._render, self._clock, "CALVIN") if self._lazy
                   else {k: v for k, v in raw["rgb_obs"].items()})
         depth = dict(raw["depth_obs"]) if self.config.depth else {}
         priv = None

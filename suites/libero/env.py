@@ -6,8 +6,10 @@ then per trial ``reset``, ``set_init_state(init_states[k])``), 10 no-op wait ste
 ``reset`` places the fixture bodies from NumPy's global RNG and the init state does not restore them, so
 before each reset we put back the RNG state (and LIBERO's property-sampler count) that the published loop
 has before its reset k (``replay.py``): the layout is a function of (task, seed, k) alone, whichever worker
-runs the episode, in whatever order, whatever the policy draws from ``numpy.random``. Images are the robosuite frames with both axes reversed (the 180-degree flip the
-published evaluations feed their policies).
+runs the episode, in whatever order, whatever the policy draws from ``numpy.random``. Images are the robosuite
+frames with both axes reversed (the 180-degree flip the published evaluations feed their policies), rendered
+only when read: an observation's ``images`` is a ``LazyImages`` drawing the MuJoCo state robosuite sampled its
+cameras at, readable until the next reset/step (``_SnapshotCamera``).
 """
 from __future__ import annotations
 
@@ -16,7 +18,8 @@ from typing import Any
 import numpy as np
 
 from vla_bench.suite import EnvConfig
-from vla_bench.types import ActionError, ActionSpec, EpisodeSpec, Observation, StepResult, SubtaskResult, VlaBenchError
+from vla_bench.types import (ActionError, ActionSpec, EpisodeSpec, FrameClock, LazyImages, Observation, StepResult,
+                             SubtaskResult, VlaBenchError)
 from vla_bench.suites.libero import protocol as P
 from vla_bench.suites.libero import replay as R
 from vla_bench.suites.libero import tasks as T
@@ -68,12 +71,47 @@ def _resize(img: np.ndarray, size: int) -> np.ndarray:
     return np.asarray(Image.fromarray(img).resize((size, size), resample=Image.BILINEAR))
 
 
-def _no_frame(shape, modality: str):
-    def sensor(obs_cache):
-        return np.zeros(shape, dtype=np.uint8)
+class _DataView:
+    """Stands in for robosuite's ``MjData`` wrapper in its render context: the renderer reads only ``_data``."""
 
-    sensor.__modality__ = modality  # what robosuite's @sensor decorator sets
-    return sensor
+    __slots__ = ("_data",)
+
+    def __init__(self, data):
+        self._data = data
+
+
+class _SnapshotCamera:
+    """A camera sensor that renders nothing when robosuite samples it: it copies the MuJoCo state of that
+    moment (``mj_copyData``, ~30 us) and returns a blank frame. ``render()`` later draws that state with the
+    camera's own robosuite sensor. robosuite samples its camera observables at the first physics substep of a
+    control step, not at its end, so a frame drawn from the state after ``step()`` would differ; drawing the
+    copy gives the pixels robosuite's observation would have held, and the live physics is never touched."""
+
+    def __init__(self, sim, observable):
+        import mujoco
+
+        self._mujoco, self._sim, self._obs = mujoco, sim, observable
+        real = observable._sensor
+        self.real = real.real if isinstance(real, _SnapshotCamera) else real
+        self.shape = tuple(observable._data_shape)
+        self._snap = mujoco.MjData(sim.model._model)
+        self.taken = False
+
+    def __call__(self, obs_cache):
+        self._mujoco.mj_copyData(self._snap, self._sim.model._model, self._sim.data._data)
+        self.taken = True
+        return np.zeros(self.shape, dtype=np.uint8)
+
+    def render(self) -> np.ndarray:
+        if not self.taken:
+            raise VlaBenchError("libero: no camera sample has been taken yet (reset the env first)")
+        ctx = self._sim._render_context_offscreen
+        live, ctx.data = ctx.data, _DataView(self._snap)
+        try:
+            obs = self._obs
+            return np.array(obs._filter(obs._corrupter(self.real({}))))
+        finally:
+            ctx.data = live
 
 
 class LiberoEnv:
@@ -83,7 +121,7 @@ class LiberoEnv:
 
     action_spec = ACTION_SPEC
 
-    def __init__(self, suite, config: EnvConfig):
+    def __init__(self, suite, config: EnvConfig, lazy: bool = True):
         self._opts = suite.options()
         self.render_size = int(self._opts["image_size"])
         cams = tuple(P.CAMERAS) if config.cameras is None else tuple(config.cameras)
@@ -102,6 +140,9 @@ class LiberoEnv:
             raise VlaBenchError(f"libero: EnvConfig.image_size must be an integer in 16..1024, got {size!r}")
         self.out_size = size or self.render_size
         self.privileged = bool(config.privileged)
+        # lazy=False renders every camera inside every env.step, as upstream's loop does (benchmarks, tests)
+        self.lazy = bool(lazy) and bool(self.cameras)
+        self._clock = FrameClock()
         self._envs_mod, _ = import_libero_envs()
         self._env = None
         self._key: tuple[str, int] | None = None
@@ -134,19 +175,24 @@ class LiberoEnv:
         # One copy of the task's open/close/turn-on samplers; every hard reset appends another (see replay.py).
         self._property_samplers = list(env.env.object_property_initializers)
 
-    def _set_camera_stubs(self, on: bool) -> None:
-        """Skip rendering frames nobody sees (set_init_state, the first 9 wait steps) by swapping the camera
-        sensors for a blank one; the sampling schedule is untouched, so later frames are identical."""
+    def _install_snapshot_cameras(self) -> None:
+        """Frames rendered when read: each camera sensor becomes a ``_SnapshotCamera``, so ``env.step`` renders
+        nothing and an observation's images are drawn on first read (``LazyImages``). Nobody reads the frames of
+        set_init_state and the wait steps, so those are never drawn either. The sampling schedule is untouched.
+        Installed after every ``reset()``: a hard reset rebuilds the sim and its sensors."""
         inner = self._env.env
+        self._cams: dict[str, _SnapshotCamera] = {}
         for cam in self.cameras:
-            name = f"{P.CAMERAS[cam]}_image"
-            obs = inner._observables[name]
+            obs = inner._observables[f"{P.CAMERAS[cam]}_image"]
+            snap = _SnapshotCamera(inner.sim, obs)
+            snap.__modality__ = obs.modality  # what robosuite's @sensor decorator sets
             # Set directly: modify_observable() would call the sensor once to validate it, i.e. render.
-            if on:
-                self._real_sensors[name] = obs._sensor
-                obs._sensor = _no_frame((self.render_size, self.render_size, 3), obs.modality)
-            else:
-                obs._sensor = self._real_sensors.pop(name)
+            obs._sensor = snap
+            self._cams[cam] = snap
+
+    def _render(self, cam: str) -> np.ndarray:
+        img = flip_image(self._cams[cam].render())
+        return _resize(img, self.out_size) if self.out_size != self.render_size else img
 
     # -- episode --------------------------------------------------------------------------------
     def _check_spec(self, spec: EpisodeSpec) -> tuple[str, int, int]:
@@ -175,18 +221,13 @@ class LiberoEnv:
         if self._key != (split, task_id):
             self._build(split, task_id)
         env = self._env
+        self._clock.advance()
         self._reset_as_trial(split, task_id, k, episode.seed)
-        self._real_sensors: dict[str, Any] = {}
-        self._set_camera_stubs(True)
-        try:
-            env.set_init_state(T.init_states(split, task_id)[k])
-            for i in range(P.NUM_WAIT_STEPS):
-                if i == P.NUM_WAIT_STEPS - 1:
-                    self._set_camera_stubs(False)
-                raw, _, _, _ = env.step(list(P.DUMMY_ACTION))
-        finally:
-            if self._real_sensors:
-                self._set_camera_stubs(False)
+        if self.lazy:  # after reset(): a hard reset builds a new sim with new camera sensors
+            self._install_snapshot_cameras()
+        env.set_init_state(T.init_states(split, task_id)[k])
+        for i in range(P.NUM_WAIT_STEPS):
+            raw, _, _, _ = env.step(list(P.DUMMY_ACTION))
         self._spec, self._steps, self._done, self._success, self._success_step = episode, 0, False, False, None
         return self._observation(raw)
 
@@ -225,6 +266,7 @@ class LiberoEnv:
         a = np.asarray(action, dtype=np.float64)
         if a.shape != (7,) or not np.all(np.isfinite(a)):
             raise ActionError(f"libero: an action must be 7 finite floats, got shape {a.shape}")
+        self._clock.advance()
         raw, reward, done, _ = self._env.step(a)
         self._steps += 1
         success = bool(done)  # LIBERO sets done = check_success(); robosuite's own horizon (1000) is never reached
@@ -253,10 +295,13 @@ class LiberoEnv:
 
     # -- observation ----------------------------------------------------------------------------
     def _observation(self, raw: dict[str, Any]) -> Observation:
-        images = {}
-        for cam in self.cameras:
-            img = flip_image(raw[f"{P.CAMERAS[cam]}_image"])
-            images[cam] = _resize(img, self.out_size) if self.out_size != self.render_size else img
+        if self.lazy:
+            images = LazyImages(self.cameras, self._render, self._clock, "LIBERO")
+        else:
+            images = {}
+            for cam in self.cameras:
+                img = flip_image(raw[f"{P.CAMERAS[cam]}_image"])
+                images[cam] = _resize(img, self.out_size) if self.out_size != self.render_size else img
         return Observation(
             images=images,
             proprio=proprio_from_obs(raw),
