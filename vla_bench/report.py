@@ -237,10 +237,10 @@ def _run_notes(runs: list[Run]) -> list[str]:
         devs = r.manifest.get("deviations") or []
         if devs:
             notes.append(f"{r.label} ({r.path.name}): deviations from the official protocol: " + "; ".join(devs))
-        lost = sum(_lost(e) for e in r.results)
         floor = (r.manifest.get("policy_built") or {}).get("floor")
         if floor:  # a policy class's ``floor``: a baseline that shows what a score needs no learning (or eyes) for
             notes.append(f"{r.label} ({r.path.name}) is a floor: {floor}")
+        lost = sum(_lost(e) for e in r.results)
         errors = sum(e.error is not None for e in r.results) - lost
         if errors:
             notes.append(f"{r.label} ({r.path.name}): {errors} episode(s) ended in an error and count as failures")

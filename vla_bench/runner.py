@@ -29,11 +29,11 @@ class EvalConfig:
     episodes: int | None = None
     episodes_per_task: int | None = None
     tasks: list[str] | None = None
-    workers: int = 1
     episode_range: str | None = None           # "A:B": official indices A..B-1 of the split
     episode_range_per_task: str | None = None  # "A:B": positions A..B-1 within each task (LIBERO init states)
     episode_ids: list[str] | None = None       # these episode ids (official order kept)
     allow_train_episodes: bool = False         # evaluate episodes the policy was trained on (a deviation)
+    workers: int = 1
     backend: str = "local"
     run_name: str | None = None
     results_dir: str = "results"
@@ -77,18 +77,6 @@ def task_names(suite, split: str, tasks: Iterable[str]) -> list[str]:
     return out
 
 
-def select_episodes(suite, split: str, episodes: int | None = None, episodes_per_task: int | None = None,
-                    tasks: Iterable[str] | None = None, episode_range: Any = None,
-                    episode_range_per_task: Any = None, episode_ids: Iterable[str] | None = None
-                    ) -> list[EpisodeSpec]:
-    """The official episode list of a split, narrowed to tasks, to the listed ids, to a range of official indices,
-    to a range of positions within each task, then the first N per task, then the first N. The order is always
-    the official one and the episodes keep their ids and seeds (a selection is a subset, not a new protocol)."""
-    eps = suite.episodes(split)
-    if tasks:
-        wanted = set(task_names(suite, split, tasks))
-        eps = [e for e in eps if e.task in wanted]
-    if episodes_per_task is not None:
 def parse_range(text: Any, flag: str = "--episode-range") -> tuple[int, int | None]:
     """``"A:B"`` (B excluded, as a Python slice), ``"A:"`` (to the end) or ``(A, B)`` as (A, B or None)."""
     if isinstance(text, (list, tuple)) and len(text) == 2:
@@ -126,13 +114,17 @@ def episode_id_list(items: Iterable[str] | None) -> list[str] | None:
     return list(dict.fromkeys(out))
 
 
-        if episodes_per_task < 1:
-            raise VlaBenchError(f"--episodes-per-task must be >= 1, got {episodes_per_task}")
-        seen: dict[str, int] = {}
-        keep = []
-        for e in eps:
-            if seen.get(e.task, 0) < episodes_per_task:
-                keep.append(e)
+def select_episodes(suite, split: str, episodes: int | None = None, episodes_per_task: int | None = None,
+                    tasks: Iterable[str] | None = None, episode_range: Any = None,
+                    episode_range_per_task: Any = None, episode_ids: Iterable[str] | None = None
+                    ) -> list[EpisodeSpec]:
+    """The official episode list of a split, narrowed to tasks, to the listed ids, to a range of official indices,
+    to a range of positions within each task, then the first N per task, then the first N. The order is always
+    the official one and the episodes keep their ids and seeds (a selection is a subset, not a new protocol)."""
+    eps = suite.episodes(split)
+    if tasks:
+        wanted = set(task_names(suite, split, tasks))
+        eps = [e for e in eps if e.task in wanted]
     if episode_ids:
         wanted_ids = list(episode_ids)
         known = {e.episode_id for e in suite.episodes(split)}
@@ -157,6 +149,14 @@ def episode_id_list(items: Iterable[str] | None) -> list[str] | None:
     if (episode_ids or episode_range is not None or episode_range_per_task is not None) and not eps:
         raise VlaBenchError("the episode selection holds no episode of " f"{suite.name}/{split} (`vla-bench list "
                             f"{suite.name} --split {split} --episodes` lists them with their indices)")
+    if episodes_per_task is not None:
+        if episodes_per_task < 1:
+            raise VlaBenchError(f"--episodes-per-task must be >= 1, got {episodes_per_task}")
+        seen: dict[str, int] = {}
+        keep = []
+        for e in eps:
+            if seen.get(e.task, 0) < episodes_per_task:
+                keep.append(e)
                 seen[e.task] = seen.get(e.task, 0) + 1
         eps = keep
     if episodes is not None:
@@ -205,6 +205,9 @@ def prepare(cfg: EvalConfig):
                                                               ("episode_range_per_task", rng_task),
                                                               ("episode_ids", episode_ids)) if v is not None}},
                               label=label, secrets=secrets)
+    trained = training_overlap(cfg.policy, cfg.policy_options, suite.name, split, episodes)
+    if trained is not None and trained[0] and not cfg.allow_train_episodes:
+        raise VlaBenchError(_overlap_refusal(trained, len(episodes)))
     if auto_warning:
         manifest["warnings"] = list(manifest.get("warnings", [])) + [auto_warning]
         if not cfg.label:
@@ -213,39 +216,6 @@ def prepare(cfg: EvalConfig):
     return suite, split, episodes, protocol, manifest, Path(cfg.results_dir) / name
 
 
-RANDOM_TINY_LABEL = "udvla-random-tiny"
-_SELECTION_KEYS = ("episodes", "episodes_per_task", "tasks", "episode_range", "episode_range_per_task",
-                   "episode_ids")
-
-
-def _describe_selection(sel: dict[str, Any]) -> str:
-    parts = [f"--episodes {sel['episodes']}"] if sel.get("episodes") is not None else []
-    if sel.get("episodes_per_task") is not None:
-        parts.append(f"--episodes-per-task {sel['episodes_per_task']}")
-    parts += [f"--task {t}" for t in sel.get("tasks") or []]
-    return " ".join(parts) or "all episodes"
-
-
-def _record_coverage(store, suite, split: str, episodes: list[EpisodeSpec]) -> None:
-    """Record how many episodes the run covers over all its sessions' selections (``episodes_requested``)
-    and, when the selections differ, a note for the report naming them."""
-    from vla_bench.store import COVERAGE_NOTE
-
-    selections = [s for s in store.manifest.get("selections") or [] if isinstance(s, dict)]
-    ids = {e.episode_id for e in episodes}
-    groups: dict[str, list] = {}
-    for sel in selections:
-    trained = training_overlap(cfg.policy, cfg.policy_options, suite.name, split, episodes)
-    if trained is not None and trained[0] and not cfg.allow_train_episodes:
-        raise VlaBenchError(_overlap_refusal(trained, len(episodes)))
-        groups.setdefault(_describe_selection(sel), []).append(sel.get("session", "?"))
-    for sel in selections[:-1]:
-        try:
-            ids |= {e.episode_id for e in select_episodes(suite, split, *(sel.get(k) for k in _SELECTION_KEYS))}
-        except (VlaBenchError, TypeError):
-            pass  # a selection this suite no longer accepts: what it ran is in the results
-    note = None
-    if len(groups) > 1:
 def _range_text(value: Any, flag: str = "--episode-range") -> tuple[int, str]:
     a, b = parse_range(value, flag)
     return a, "" if b is None else str(b)
@@ -318,6 +288,42 @@ def _record_training_overlap(store, cfg: EvalConfig, suite, split: str, episodes
         store._write_manifest()
 
 
+RANDOM_TINY_LABEL = "udvla-random-tiny"
+_SELECTION_KEYS = ("episodes", "episodes_per_task", "tasks", "episode_range", "episode_range_per_task",
+                   "episode_ids")
+
+
+def _describe_selection(sel: dict[str, Any]) -> str:
+    parts = [f"--episodes {sel['episodes']}"] if sel.get("episodes") is not None else []
+    if sel.get("episodes_per_task") is not None:
+        parts.append(f"--episodes-per-task {sel['episodes_per_task']}")
+    parts += [f"--task {t}" for t in sel.get("tasks") or []]
+    for key in ("episode_range", "episode_range_per_task"):
+        if sel.get(key) is not None:
+            parts.append(f"--{key.replace('_', '-')} {sel[key]}")
+    if sel.get("episode_ids"):
+        ids = sel["episode_ids"]
+        parts.append(f"--episode-ids {','.join(ids[:4])}{',...' if len(ids) > 4 else ''} ({len(ids)} ids)")
+    return " ".join(parts) or "all episodes"
+
+
+def _record_coverage(store, suite, split: str, episodes: list[EpisodeSpec]) -> None:
+    """Record how many episodes the run covers over all its sessions' selections (``episodes_requested``)
+    and, when the selections differ, a note for the report naming them."""
+    from vla_bench.store import COVERAGE_NOTE
+
+    selections = [s for s in store.manifest.get("selections") or [] if isinstance(s, dict)]
+    ids = {e.episode_id for e in episodes}
+    groups: dict[str, list] = {}
+    for sel in selections:
+        groups.setdefault(_describe_selection(sel), []).append(sel.get("session", "?"))
+    for sel in selections[:-1]:
+        try:
+            ids |= {e.episode_id for e in select_episodes(suite, split, *(sel.get(k) for k in _SELECTION_KEYS))}
+        except (VlaBenchError, TypeError):
+            pass  # a selection this suite no longer accepts: what it ran is in the results
+    note = None
+    if len(groups) > 1:
         note = (f"{COVERAGE_NOTE}{store.root.name} covers {len(ids)} episodes, the union of its sessions' "
                 "selections: " + "; ".join(f"{d} (session{'s' if len(v) > 1 else ''} {', '.join(map(str, v))})"
                                              for d, v in groups.items()))
@@ -327,17 +333,12 @@ def _record_training_overlap(store, cfg: EvalConfig, suite, split: str, episodes
 def evaluate(cfg: EvalConfig, backend: Backend | None = None) -> Path:
     """Run (or resume) an evaluation; returns the run directory. Finished episodes are never rerun."""
     from vla_bench.store import RunStore, final_results
-    for key in ("episode_range", "episode_range_per_task"):
-        if sel.get(key) is not None:
-            parts.append(f"--{key.replace('_', '-')} {sel[key]}")
-    if sel.get("episode_ids"):
-        ids = sel["episode_ids"]
-        parts.append(f"--episode-ids {','.join(ids[:4])}{',...' if len(ids) > 4 else ''} ({len(ids)} ids)")
 
     suite, split, episodes, protocol, manifest, run_dir = prepare(cfg)
     store = RunStore.open(run_dir, manifest)
     try:
         _record_coverage(store, suite, split, episodes)
+        _record_training_overlap(store, cfg, suite, split, episodes)
         job = Job(suite=cfg.suite, suite_options=cfg.suite_options, policy=cfg.policy,
                   policy_options=cfg.policy_options,
                   reset_policy_each_subtask=protocol.reset_policy_each_subtask,
@@ -367,7 +368,6 @@ def evaluate(cfg: EvalConfig, backend: Backend | None = None) -> Path:
             final = not retryable(result, job.max_attempts)
             progress.update(result, final=final)
             if final:
-        _record_training_overlap(store, cfg, suite, split, episodes)
                 guard.check(result)
                 if monitor is not None and monitor.add(result):
                     raise stopping.Stop  # dispatch no more episodes
