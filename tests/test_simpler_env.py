@@ -76,6 +76,46 @@ def test_rgb_smoke_rollout_every_task(suite, first_episodes):
         env.close()
 
 
+def test_lazy_frames_equal_an_env_that_renders_every_step(suite, first_episodes):
+    """Frames (green-screen overlay included) are rendered only when read: read at steps 0, k, 2k they equal
+    those of an env whose every step renders, as ManiSkill's own step does; the physics is identical; a frame
+    read after the env stepped on is an error."""
+    import pickle
+
+    from vla_bench.suites.simpler.env import SimplerEpisodeEnv
+    from vla_bench.types import LazyImages
+
+    spec = first_episodes["PutCarrotOnPlateInScene-v1"]
+    lazy, eager = suite.make_env(EnvConfig()), SimplerEpisodeEnv(suite, EnvConfig(), lazy=False)
+    rng = np.random.default_rng(2)
+    actions = np.clip(rng.normal(0, 0.02, (10, 7)), -1, 1)
+    actions[:, 6] = np.where(np.arange(10) < 5, 1.0, -1.0)
+    try:
+        ol, oe = lazy.reset(spec), eager.reset(spec)
+        assert isinstance(ol.images, LazyImages) and isinstance(oe.images, dict)
+        assert np.array_equal(ol.images[CAM], oe.images[CAM])
+        for t, a in enumerate(actions, start=1):
+            stale = ol
+            rl, re_ = lazy.step(a), eager.step(a)
+            ol, oe = rl.obs, re_.obs
+            assert ol.images.rendered == ()
+            assert ol.proprio.tolist() == oe.proprio.tolist() and rl.info == re_.info
+            if t == 2:
+                with pytest.raises(VlaBenchError, match="after the env stepped on"):
+                    stale.images[CAM]
+            if t % 5 == 0:
+                assert np.array_equal(ol.images[CAM], oe.images[CAM]), t
+        ul, ue = lazy._env.unwrapped, eager._env.unwrapped
+        assert np.array_equal(ul.agent.robot.get_qpos().numpy(), ue.agent.robot.get_qpos().numpy())
+        assert np.array_equal(ul.agent.robot.get_qvel().numpy(), ue.agent.robot.get_qvel().numpy())
+        src = ul.source_obj_name
+        assert np.array_equal(ul.objs[src].pose.raw_pose.numpy(), ue.objs[src].pose.raw_pose.numpy())
+        assert isinstance(pickle.loads(pickle.dumps(ol.images)), dict)
+    finally:
+        lazy.close()
+        eager.close()
+
+
 def test_expert_succeeds_and_zero_policy_fails(suite, physics_env):
     spec = next(e for e in suite.episodes() if e.task == "PutCarrotOnPlateInScene-v1")
     job = Job(suite="simpler", suite_options={}, policy="simpler-expert", policy_options={})

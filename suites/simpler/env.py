@@ -7,6 +7,9 @@ four tasks; each is a different ManiSkill class). ManiSkill3 keeps the green-scr
 objects kept from it in class attributes shared by every Bridge env of a process, so a second env would
 overwrite the first one's background. Each cached env is therefore an instance of its own throw-away
 subclass that carries fresh copies of those attributes, which keeps the four envs independent.
+
+Camera frames are rendered when read: ``step`` leaves the camera undrawn and an observation's ``images`` is a
+``LazyImages`` that runs ManiSkill's sensor path (overlay included) on first read, until the next step.
 """
 from __future__ import annotations
 
@@ -19,7 +22,8 @@ from vla_bench.suite import EnvConfig
 from vla_bench.suites.simpler.assets import use_asset_dir
 from vla_bench.suites.simpler.protocol import ACTION_SPEC
 from vla_bench.suites.simpler.tasks import CAMERA, CONTROL_MODE, TASKS, BridgeTask
-from vla_bench.types import ActionError, EpisodeSpec, Observation, StepResult, SubtaskResult, VlaBenchError
+from vla_bench.types import (ActionError, EpisodeSpec, FrameClock, LazyImages, Observation, StepResult, SubtaskResult,
+                             VlaBenchError)
 
 FINGER_CLOSED, FINGER_OPEN = 0.015, 0.037
 _PHYSICS_OBS_MODES = ["rgb+segmentation", "state_dict", "state", "none"]
@@ -57,6 +61,12 @@ def _install_pci_wrapper() -> None:
     sapien_env.parse_sim_and_render_backend = parse  # imported by name there
 
 
+def _obs_without_sensor_data(self, info: dict, apply_texture_transforms: bool = True) -> dict:
+    """ManiSkill's observation with its camera left undrawn: frames are rendered when read (``LazyImages``).
+    Rendering touches no physics, so a frame drawn before the next step is the one ``step`` would have drawn."""
+    return dict(agent=self._get_obs_agent(), extra=self._get_obs_extra(info))
+
+
 def _pose7(pose) -> np.ndarray:
     return pose.raw_pose[0].detach().cpu().numpy().astype(np.float64)
 
@@ -64,7 +74,7 @@ def _pose7(pose) -> np.ndarray:
 class SimplerEpisodeEnv:
     action_spec = ACTION_SPEC
 
-    def __init__(self, suite, config: EnvConfig):
+    def __init__(self, suite, config: EnvConfig, lazy: bool = True):
         cameras = (CAMERA,) if config.cameras is None else tuple(config.cameras)
         unknown = [c for c in cameras if c != CAMERA]
         if unknown:
@@ -76,6 +86,9 @@ class SimplerEpisodeEnv:
         self.suite = suite
         self.config = config
         self.render = bool(cameras)
+        # lazy=False renders the camera (and the overlay) inside every env.step, as upstream's loop does
+        self.lazy = bool(lazy) and self.render
+        self._clock = FrameClock()
         self.render_backend = suite.render_backend or default_render_backend()
         self.asset_dir = use_asset_dir()  # raises with what to do before ManiSkill could prompt for a download
         if self.render and self.render_backend.startswith("pci:"):
@@ -98,6 +111,8 @@ class SimplerEpisodeEnv:
             if self.render:
                 kwargs.update(obs_mode="rgb+segmentation", render_backend=self.render_backend,
                               sensor_configs={"shader_pack": "default"})
+                if self.lazy:
+                    attrs["_get_obs_with_sensor_data"] = _obs_without_sensor_data
             else:  # physics only: no cameras, no overlay (dynamics, success and grasp flags are unchanged)
                 attrs.update(SUPPORTED_OBS_MODES=_PHYSICS_OBS_MODES, rgb_overlay_mode="none")
                 kwargs.update(obs_mode="state_dict", render_backend="none")
@@ -119,6 +134,7 @@ class SimplerEpisodeEnv:
         self._task, self._episode = task, episode
         self._max_steps = episode.max_steps or self.suite.step_limit(task.env_id)
         self._env = self.sim(task.env_id)
+        self._clock.advance()
         obs, info = self._env.reset(seed=int(episode.seed), options={"episode_id": torch.tensor([k])})
         self._steps = 0
         self._done = False
@@ -134,6 +150,7 @@ class SimplerEpisodeEnv:
         if a.shape != (7,) or not np.isfinite(a).all():
             raise ActionError(f"simpler: one action is 7 finite numbers, got shape {np.shape(action)}"
                               + ("" if a.shape != (7,) else " with NaN/inf"))
+        self._clock.advance()
         obs, _, _, _, info = self._env.step(a[None])
         self._steps += 1
         flags = self._info = self._flags(info)
@@ -189,14 +206,10 @@ class SimplerEpisodeEnv:
         ee_base = _pose7(arm.ee_pose_at_base)
         opening = float(np.clip((qpos[6:8].mean() - FINGER_CLOSED) / (FINGER_OPEN - FINGER_CLOSED), 0.0, 1.0))
         images = {}
-        if self.render:
-            rgb = obs["sensor_data"][CAMERA]["rgb"][0].cpu().numpy()
-            if self.config.image_size:
-                import cv2
-
-                s = self.config.image_size
-                rgb = cv2.resize(rgb, (s, s), interpolation=cv2.INTER_AREA)
-            images[CAMERA] = np.ascontiguousarray(rgb, dtype=np.uint8)
+        if self.lazy:
+            images = LazyImages((CAMERA,), self._render, self._clock, "SimplerEnv")
+        elif self.render:
+            images[CAMERA] = self._frame(obs["sensor_data"])
         state = {"qpos": qpos, "ee_pose_base": ee_base, "ee_pose_world": _pose7(arm.ee_pose),
                  "target_ee_pose_base": _pose7(arm._target_pose)}
         return Observation(
@@ -206,6 +219,19 @@ class SimplerEpisodeEnv:
             instruction=self._task.instruction, state=state, subtask=self._task.env_id, subtask_index=0,
             step=self._steps, privileged=self._privileged(u, state) if self.config.privileged else None,
         )
+
+    def _frame(self, sensor_data: dict) -> np.ndarray:
+        rgb = sensor_data[CAMERA]["rgb"][0].cpu().numpy()
+        if self.config.image_size:
+            import cv2
+
+            s = self.config.image_size
+            rgb = cv2.resize(rgb, (s, s), interpolation=cv2.INTER_AREA)
+        return np.ascontiguousarray(rgb, dtype=np.uint8)
+
+    def _render(self, camera: str) -> np.ndarray:
+        # ManiSkill's own sensor path, green-screen overlay included, on the state the last step left
+        return self._frame(self._env.unwrapped._get_obs_sensor_data())
 
     def _privileged(self, u, state: dict) -> dict[str, Any]:
         src, tgt = u.objs[u.source_obj_name], u.objs[u.target_obj_name]
