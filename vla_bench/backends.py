@@ -12,7 +12,6 @@ import signal
 import sys
 import tempfile
 import time
-import traceback
 from collections import deque
 from dataclasses import dataclass, replace
 from typing import Any, Callable, Protocol
@@ -73,7 +72,9 @@ def _worker_main(job: Job, conn, index: int = 0) -> None:
         with quiet_fds():
             worker = Worker(job, index, policy)
     except BaseException as exc:
-        msg = str(exc) if isinstance(exc, VlaBenchError) else f"{type(exc).__name__}: {exc}\n{traceback.format_exc()}"
+        from vla_bench.registry import raised_where
+
+        msg = str(exc) if isinstance(exc, VlaBenchError) else raised_where(exc)  # one line; no traceback
         conn.send(("init_error", msg))
         return
     try:
@@ -123,7 +124,7 @@ class _Services:
             raise VlaBenchError(f"the policy service died while starting ({_exit_reason(proc.exitcode)})")
         if kind == "init_error":
             proc.join(5)
-            raise VlaBenchError(f"could not start the policy service:\n{payload}")
+            raise VlaBenchError(f"could not start the policy service: {payload}")
         if on_ready:
             on_ready(payload)
         self.procs[i], self.ready[i] = proc, parent
@@ -248,7 +249,7 @@ class LocalBackend:
                             while s.conn.poll():
                                 kind, payload = s.conn.recv()
                                 if kind == "init_error":
-                                    raise VlaBenchError(f"could not start a worker:\n{payload}")
+                                    raise VlaBenchError(f"could not start a worker: {payload}")
                                 if kind == "ready":
                                     s.ready = True
                                     if on_ready:

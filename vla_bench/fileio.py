@@ -165,7 +165,7 @@ def write_outputs(folder: Path, files: dict[str, Data], what: str = "report", cl
     names = list(files) + [n for n in claim if n not in files]
     listed = _listed(folder)
     foreign = [n for n in names if (folder / n).exists() and n not in listed]
-    if foreign and not _legacy_ours(folder):
+    if foreign and ((folder / OUTPUTS).exists() or not _legacy_ours(folder)):  # legacy: before OUTPUTS was kept
         raise VlaBenchError(f"refusing to overwrite {folder / foreign[0]}: vla-bench did not write it (no record "
                             f"in {folder / OUTPUTS}). Pass --out to another folder, or move the file away.")
     paths = [atomic_write(folder / name, data, f"the {what}") for name, data in files.items()]

@@ -97,6 +97,20 @@ def _load(target: Callable[..., Any] | str, kind: str, name: str) -> Callable[..
         raise VlaBenchError(f"{kind} {name!r}: {module!r} has no attribute {attr!r}") from exc
 
 
+def raised_where(exc: BaseException) -> str:
+    """``Type: message (file, line N: code)`` of the innermost frame: an exception in one line."""
+    import linecache
+    import traceback
+
+    text = f"{type(exc).__name__}: {exc}".splitlines()[0] if str(exc) else type(exc).__name__
+    frames = traceback.extract_tb(exc.__traceback__)
+    if frames:
+        f = frames[-1]
+        code = (f.line or linecache.getline(f.filename, f.lineno)).strip()
+        text += f" (at {f.filename}, line {f.lineno}" + (f": {code})" if code else ")")
+    return text
+
+
 def _import_failure(kind: str, name: str, module: str, exc: BaseException) -> str:
     """One paragraph for a module that raised while being imported: the error, the file and line, the hint."""
     import linecache
@@ -210,8 +224,15 @@ def suite_class(name: str) -> Any | None:
 
 
 def make_policy(name: str, **options: Any) -> Any:
-    """Build a policy as its class defines it (``policy.as_policy`` adapts a simple one to sessions)."""
-    policy = _construct("policy", name, resolve("policy", name), options)
+    """Build a policy as its class defines it (``policy.as_policy`` adapts a simple one to sessions). A
+    constructor that raises is a one-line VlaBenchError naming the policy, the error and where it was raised."""
+    factory = resolve("policy", name)
+    try:
+        policy = _construct("policy", name, factory, options)
+    except VlaBenchError:
+        raise
+    except Exception as exc:
+        raise VlaBenchError(f"policy {name!r} could not be built: {raised_where(exc)}") from exc
     if not getattr(policy, "name", None) or getattr(policy, "name") == "policy":
         try:
             policy.name = name

@@ -7,6 +7,7 @@ report looks, and a suite that declares nothing gets ``suite.default_layout``.
 from __future__ import annotations
 
 import json
+import re
 from collections import defaultdict
 from dataclasses import dataclass, field
 from importlib import resources
@@ -294,15 +295,30 @@ def build_tables(runs: list[Run], reference: bool = False, ci: bool = True) -> l
     return tables
 
 
+def md_text(text: Any) -> Any:
+    """Text for markdown that cannot become HTML or break a table: a tag start ``<x``/``</``/``<!``, an entity
+    ``&x;`` and ``|`` are escaped (labels, task names and notes come from users and files); other text as is."""
+    if not isinstance(text, str):
+        return text
+    text = _MD_ENTITY.sub("&amp;", text)
+    text = _MD_TAG.sub("&lt;", text)
+    return text.replace("|", "\\|")
+
+
+_MD_ENTITY = re.compile(r"&(?=#?\w+;)")
+_MD_TAG = re.compile(r"<(?=[A-Za-z/!?])")
+
+
 def to_markdown(tables: list[Table]) -> str:
     parts = []
     for t in tables:
         if t.frame.empty:
             continue
-        parts.append(f"### {t.title or t.name}\n\n{t.frame.to_markdown(index=False)}\n")
+        frame = t.frame.rename(columns=md_text).apply(lambda col: col.map(md_text))
+        parts.append(f"### {md_text(t.title or t.name)}\n\n{frame.to_markdown(index=False)}\n")
         notes = [n for n in t.notes if n]
         if notes:
-            parts.append("\n".join(f"- {n}" for n in notes) + "\n")
+            parts.append("\n".join(f"- {md_text(n)}" for n in notes) + "\n")
     return "\n".join(parts)
 
 

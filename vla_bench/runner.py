@@ -7,6 +7,7 @@ episode, whatever backend ran it.
 """
 from __future__ import annotations
 
+import os
 import sys
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -54,6 +55,13 @@ class EvalConfig:
     def __post_init__(self) -> None:
         if self.policy_workers < 0:
             raise VlaBenchError(f"--policy-workers must be >= 0, got {self.policy_workers}")
+        if self.workers < 0:
+            raise VlaBenchError(f"--workers must be >= 0 (0 = run in this process), got {self.workers}")
+        if self.episode_timeout is not None and not (0 < self.episode_timeout < float("inf")):
+            raise VlaBenchError(f"--episode-timeout must be a positive number of seconds, got {self.episode_timeout:g}")
+        if self.max_batch < 1 or not self.max_wait_ms >= 0:
+            raise VlaBenchError(f"--max-batch must be >= 1 and --max-wait-ms >= 0, got {self.max_batch} and "
+                                f"{self.max_wait_ms:g}")
         if self.device is not None:
             self.policy_options = {**self.policy_options, "device": self.device}
 
@@ -170,6 +178,27 @@ def _slug(text: str) -> str:
     return "".join(c if c.isalnum() or c in "-_." else "-" for c in text).strip("-")
 
 
+def check_run_name(name: str) -> str:
+    """A ``--run-name`` is one folder inside ``--results-dir``: one path component of printable characters."""
+    why = None
+    if not name.strip():
+        why = "it is empty"
+    elif name in (".", ".."):
+        why = f"{name!r} is not a folder of its own"
+    elif "/" in name or "\\" in name or os.sep in name or (os.altsep and os.altsep in name):
+        why = "it contains a path separator"
+    elif not name.isprintable():
+        bad = next(c for c in name if not c.isprintable())
+        why = f"it contains the non-printable character {bad!r}"
+    elif len(name.encode()) > 200:
+        why = "it is longer than 200 bytes"
+    if why:
+        raise VlaBenchError(f"bad --run-name {name!r}: {why}. A run name is one folder name inside --results-dir "
+                            "(printable characters, no '/'; not '.' or '..'); pass --results-dir to put runs "
+                            "elsewhere")
+    return name
+
+
 def prepare(cfg: EvalConfig):
     """Validate the config and build the manifest without running anything (cheap, no simulator)."""
     from vla_bench.store import build_manifest
@@ -212,7 +241,7 @@ def prepare(cfg: EvalConfig):
         manifest["warnings"] = list(manifest.get("warnings", [])) + [auto_warning]
         if not cfg.label:
             manifest["label_auto"] = True
-    name = cfg.run_name or _slug(f"{suite.name}-{split}-{cfg.policy}")
+    name = check_run_name(cfg.run_name) if cfg.run_name is not None else _slug(f"{suite.name}-{split}-{cfg.policy}")
     return suite, split, episodes, protocol, manifest, Path(cfg.results_dir) / name
 
 

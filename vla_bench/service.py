@@ -152,7 +152,7 @@ def serve_forever(policy_name: str, policy_options: dict[str, Any], config: Serv
         policy = as_policy(registry.make_policy(policy_name, **policy_options), policy_name)
         listener = Listener(config.address, family="AF_UNIX", authkey=config.authkey)
     except BaseException as exc:
-        msg = str(exc) if isinstance(exc, VlaBenchError) else f"{type(exc).__name__}: {exc}\n{traceback.format_exc()}"
+        msg = str(exc) if isinstance(exc, VlaBenchError) else registry.raised_where(exc)  # one line
         if ready is not None:
             ready.send(("init_error", msg))
         return
