@@ -348,3 +348,78 @@ def test_markdown_report_escapes_html_from_labels(tmp_path, capsys):
     assert "<img" not in md and "<b>" not in md and "&amp;amp;" in md
     assert "&lt;img src=x" in md and "A\\|B" in md
     assert "<img" not in capsys.readouterr().out
+
+
+# ------------------------------------------------------------------------------------------ 5. checkpoints
+
+@pytest.fixture(scope="module")
+def bundle(tmp_path_factory):
+    import torch
+
+    from vla_bench.adapters.udvla.checkpoint import save_bundle
+    from vla_bench.registry import make_policy
+
+    n = torch.get_num_threads()
+    torch.set_num_threads(1)
+    p = make_policy("udvla", steps=2)
+    folder = tmp_path_factory.mktemp("ck") / "bundle"
+    save_bundle(folder, p.backbone, {"chunk": 10}, normalizer=p.normalizer, fast=p.fast, vq=p.vq)
+    torch.set_num_threads(n)
+    return folder
+
+
+def _truncate(path: Path, keep: float = 0.5) -> None:
+    os.truncate(path, int(path.stat().st_size * keep))
+
+
+@pytest.mark.udvla
+@pytest.mark.parametrize("damage, file, words", [
+    ("truncate", "udvla.json", "is damaged: not valid JSON"),
+    ("empty", "udvla.json", "is damaged: not valid JSON"),
+    ("truncate", "model.safetensors", "is damaged: not a complete safetensors file"),
+    ("truncate", "vq.safetensors", "is damaged: not a complete safetensors file"),
+    ("delete", "vq.safetensors", "is missing"),
+    ("truncate", "fast/processor_config.json", "is damaged: not valid JSON"),
+    ("truncate", "fast/tokenizer.json", "is damaged"),
+    ("swap", "model.safetensors", "does not match the model"),
+])
+def test_a_damaged_checkpoint_names_the_file(bundle, tmp_path, capsys, damage, file, words):
+    from vla_bench.registry import make_policy
+    from vla_bench.types import VlaBenchError
+
+    ck = tmp_path / "ck"
+    shutil.copytree(bundle, ck)
+    target = ck / file
+    if damage == "truncate":
+        _truncate(target)
+    elif damage == "empty":
+        target.write_bytes(b"")
+    elif damage == "delete":
+        target.unlink()
+    else:  # another model's weights (the image tokenizer's) under the model's name
+        shutil.copy(ck / "vq.safetensors", target)
+    with pytest.raises(VlaBenchError) as info:
+        make_policy("udvla", checkpoint=str(ck))
+    msg = str(info.value)
+    assert str(target) in msg and words in msg and "\n" not in msg, msg
+    if file == "model.safetensors" and damage == "truncate":  # through eval, in a worker process: one line too
+        line = one_line_error(err_of(capsys, ["eval", "--suite", TOY, "--policy", "udvla", "--policy-arg",
+                                              f"checkpoint={ck}", "--workers", "1", "--no-progress",
+                                              "--results-dir", str(tmp_path / "res")]))
+        assert line.startswith("vla-bench: error: could not start a worker: weights file") and str(target) in line
+
+
+@pytest.mark.udvla
+@pytest.mark.parametrize("content", [[], ["README.txt", "pytorch_model.bin"]])
+def test_an_empty_or_unrecognised_folder_says_what_a_checkpoint_holds(tmp_path, content):
+    from vla_bench.registry import make_policy
+    from vla_bench.types import VlaBenchError
+
+    for name in content:
+        (tmp_path / name).write_text("x")
+    with pytest.raises(VlaBenchError) as info:
+        make_policy("udvla", checkpoint=str(tmp_path))
+    msg = str(info.value)
+    assert f"{tmp_path} is not a checkpoint: expected udvla.json + model.safetensors" in msg
+    assert "config.json + model.safetensors" in msg
+    assert ("holds nothing" in msg) if not content else ("README.txt, pytorch_model.bin" in msg)

@@ -21,12 +21,59 @@ _SHAPE_FIELDS = ("hidden_size", "intermediate_size", "num_hidden_layers", "num_a
                  "num_key_value_heads", "max_position_embeddings", "rms_norm_eps")
 
 
-def _load_state_dict(folder: Path) -> dict[str, torch.Tensor]:
+def _size(path: Path) -> str:
+    try:
+        return f"{path.stat().st_size} bytes"
+    except OSError:
+        return "unreadable"
+
+
+def read_json(path: Path, what: str = "checkpoint file") -> dict:
+    """A checkpoint's JSON file as a dict; a VlaBenchError naming the file and what is wrong with it."""
+    path = Path(path)
+    if not path.is_file():
+        raise VlaBenchError(f"{what} {path} is missing")
+    try:
+        data = json.loads(path.read_bytes().decode("utf-8"))
+    except UnicodeDecodeError as exc:
+        raise VlaBenchError(f"{what} {path} is damaged: not UTF-8 text (byte {exc.start}; {_size(path)})") from None
+    except ValueError as exc:
+        where = f"line {exc.lineno}, column {exc.colno}: {exc.msg}" if hasattr(exc, "lineno") else str(exc)
+        raise VlaBenchError(f"{what} {path} is damaged: not valid JSON ({where}; {_size(path)}: truncated or "
+                            "overwritten?). Copy the checkpoint again.") from None
+    except OSError as exc:
+        raise VlaBenchError(f"cannot read {what} {path}: {exc.strerror or exc}") from None
+    if not isinstance(data, dict):
+        raise VlaBenchError(f"{what} {path} is damaged: a JSON {type(data).__name__}, not an object")
+    return data
+
+
+def read_safetensors(path: Path, what: str = "weights file") -> dict[str, torch.Tensor]:
+    """A safetensors file's tensors; a VlaBenchError naming the file when it is missing, truncated or not one."""
     from safetensors.torch import load_file
 
+    path = Path(path)
+    if not path.is_file():
+        raise VlaBenchError(f"{what} {path} is missing")
+    try:
+        return load_file(str(path))
+    except Exception as exc:  # safetensors' SafetensorError, OSError, a bad header
+        first = str(exc).splitlines()[0] if str(exc) else type(exc).__name__
+        raise VlaBenchError(f"{what} {path} is damaged: not a complete safetensors file ({first}; {_size(path)}: "
+                            "truncated or overwritten?). Copy the checkpoint again.") from None
+
+
+def _field(meta: dict, key: str, path: Path, kind: type = dict):
+    if not isinstance(meta.get(key), kind):
+        raise VlaBenchError(f"checkpoint file {path} is damaged: field {key!r} is missing or not a {kind.__name__}")
+    return meta[key]
+
+
+def _load_state_dict(folder: Path) -> dict[str, torch.Tensor]:
     index = folder / "model.safetensors.index.json"
     if index.exists():
-        files = sorted(set(json.loads(index.read_text())["weight_map"].values()))
+        weight_map = _field(read_json(index), "weight_map", index)
+        files = sorted(set(map(str, weight_map.values())))
     elif (folder / "model.safetensors").exists():
         files = ["model.safetensors"]
     else:
@@ -35,7 +82,7 @@ def _load_state_dict(folder: Path) -> dict[str, torch.Tensor]:
     for f in files:
         if not (folder / f).exists():
             raise VlaBenchError(f"checkpoint shard {folder / f} is missing")
-        state.update(load_file(str(folder / f)))
+        state.update(read_safetensors(folder / f, "checkpoint shard"))
     return state
 
 
@@ -67,7 +114,7 @@ def load_released(folder, action_len: int = 70, fast_vocab: int = 1024, views=No
     folder = Path(folder)
     if not (folder / "config.json").exists():
         raise VlaBenchError(f"{folder} is not a checkpoint directory (no config.json)")
-    cfg = json.loads((folder / "config.json").read_text())
+    cfg = read_json(folder / "config.json")
     if cfg.get("action_experts"):
         raise VlaBenchError("checkpoint has action_experts=true (a flow-matching head); only the "
                             "released action_experts=false layout is supported")
@@ -81,10 +128,19 @@ def load_released(folder, action_len: int = 70, fast_vocab: int = 1024, views=No
     try:
         lm.load_state_dict(state, strict=True, assign=True)
     except RuntimeError as exc:
-        raise VlaBenchError(f"checkpoint weights do not match the Emu3 backbone: {exc}") from exc
+        raise VlaBenchError(f"checkpoint weights in {folder} do not match the Emu3 backbone of its config.json: "
+                            f"{str(exc).splitlines()[0]}") from None
     lm.model.rotary_emb = type(lm.model.rotary_emb)(config=tcfg)  # non-persistent RoPE buffers were on 'meta'
     lm = lm.to(device=device, dtype=dtype).eval()
     return Backbone(lm, layout), cfg
+
+
+def _load_into(module, state: dict, path: Path, meta_path: Path) -> None:
+    try:
+        module.load_state_dict(state, strict=True)
+    except RuntimeError as exc:
+        raise VlaBenchError(f"weights file {path} does not match the model {meta_path} describes: "
+                            f"{str(exc).splitlines()[0]} (files of two different checkpoints?)") from None
 
 
 def write_released(folder, backbone: Backbone, shards: int = 1, extra: dict | None = None) -> Path:
@@ -153,23 +209,30 @@ def save_bundle(folder, backbone: Backbone, policy: dict, normalizer=None, fast=
 
 def load_bundle(folder, device: str = "cpu"):
     """-> (Backbone, meta dict, FastTokenizer | None, TinyVQ | None)."""
-    from safetensors.torch import load_file
-
     from vla_bench.adapters.udvla.fast import FastTokenizer
     from vla_bench.adapters.udvla.vq import TinyVQ
 
     folder = Path(folder)
-    meta = json.loads((folder / "udvla.json").read_text())
-    layout = TokenLayout.from_dict(meta["layout"])
-    m = dict(meta["model"])
-    tcfg = text_config(layout, rope_theta=m.pop("rope_theta"), **m)
+    mpath = folder / "udvla.json"
+    meta = read_json(mpath)
+    try:
+        layout = TokenLayout.from_dict(_field(meta, "layout", mpath))
+        m = dict(_field(meta, "model", mpath))
+        tcfg = text_config(layout, rope_theta=m.pop("rope_theta"), **m)
+    except (KeyError, TypeError, ValueError) as exc:
+        raise VlaBenchError(f"checkpoint file {mpath} is damaged: its layout or model fields are not a UD-VLA "
+                            f"model ({type(exc).__name__}: {exc})") from None
     lm = build_lm(tcfg, seed=None, device=device)
-    lm.load_state_dict(load_file(str(folder / "model.safetensors")), strict=True)
+    _load_into(lm, read_safetensors(folder / "model.safetensors"), folder / "model.safetensors", mpath)
     fast = FastTokenizer.load(folder / "fast") if (folder / "fast").exists() else None
     vq = None
     if meta.get("vq"):
-        v = meta["vq"]
-        vq = TinyVQ(v["codebook_size"], v["channels"], v["embed_dim"])
-        vq.load_state_dict(load_file(str(folder / "vq.safetensors")))
+        v = _field(meta, "vq", mpath)
+        try:
+            vq = TinyVQ(v["codebook_size"], v["channels"], v["embed_dim"])
+        except (KeyError, TypeError, ValueError) as exc:
+            raise VlaBenchError(f"checkpoint file {mpath} is damaged: field 'vq' ({type(exc).__name__}: {exc})") from None
+        _load_into(vq, read_safetensors(folder / "vq.safetensors", "image tokenizer weights"),
+                   folder / "vq.safetensors", mpath)
         vq.eval()
     return Backbone(lm.eval(), layout), meta, fast, vq

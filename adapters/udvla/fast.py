@@ -179,15 +179,21 @@ class FastTokenizer:
         for p in (cfg_path, tok_path):
             if not p.exists():
                 raise VlaBenchError(f"FAST tokenizer folder {folder} has no {p.name}")
-        cfg = json.loads(cfg_path.read_text())
+        from vla_bench.adapters.udvla.checkpoint import read_json
+
+        cfg = read_json(cfg_path, "FAST tokenizer file")
         clean = False  # transformers' default when tokenizer_config.json does not say
         if (folder / "tokenizer_config.json").exists():
-            clean = bool(json.loads((folder / "tokenizer_config.json").read_text())
+            clean = bool(read_json(folder / "tokenizer_config.json", "FAST tokenizer file")
                          .get("clean_up_tokenization_spaces", False))
         params = FastParams(scale=cfg["scale"], vocab_size=cfg["vocab_size"], min_token=cfg["min_token"],
                             time_horizon=time_horizon or cfg.get("time_horizon"),
                             action_dim=action_dim or cfg.get("action_dim"))
-        return cls(params, Tokenizer.from_file(str(tok_path)), clean_up_spaces=clean)
+        try:
+            tok = Tokenizer.from_file(str(tok_path))
+        except Exception as exc:  # tokenizers raises a bare Exception for a damaged file
+            raise VlaBenchError(f"FAST tokenizer file {tok_path} is damaged: {str(exc).splitlines()[0]}") from None
+        return cls(params, tok, clean_up_spaces=clean)
 
 
 def load_fast_plus(time_horizon: int | None = None, action_dim: int | None = None) -> FastTokenizer:

@@ -122,6 +122,12 @@ class UDVLAPolicy(BasePolicy):
 
         if not folder.is_dir():
             raise VlaBenchError(f"udvla checkpoint {folder} is not a directory")
+        if not (folder / "udvla.json").exists() and not (folder / "config.json").exists():
+            held = sorted(p.name for p in folder.iterdir())[:8]
+            raise VlaBenchError(
+                f"udvla checkpoint {folder} is not a checkpoint: expected udvla.json + model.safetensors (a bundle "
+                "from vla-bench train) or config.json + model.safetensors[.index.json] (a released UD-VLA "
+                f"checkpoint); it holds {', '.join(held) if held else 'nothing'}")
         if (folder / "udvla.json").exists():
             self.backbone, meta, self.fast, self.vq = load_bundle(folder, self.device)
             self.backbone.lm.to(dtype=self.dtype)
