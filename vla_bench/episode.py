@@ -121,7 +121,7 @@ def run_episode(env, policy, spec: EpisodeSpec, job: Job, attempt: int = 1,
             o.start(spec, obs)
         while True:
             obs.step = steps
-            chunk = action_spec.validate(policy.act_batch([session], [obs])[0])
+            chunk = action_spec.check_range(action_spec.validate(policy.act_batch([session], [obs])[0]))
             for a in chunk:
                 for o in observers:
                     if hasattr(o, "act"):  # optional: observers that record the executed actions

@@ -65,7 +65,7 @@ class SuiteGymEnv(gym.Env):
     def step(self, action):
         if self._episode is None:
             raise VlaBenchError("call reset() before step()")
-        a = self.env.action_spec.validate(action)
+        a = self.env.action_spec.check_range(self.env.action_spec.validate(action))
         if len(a) != 1:
             raise VlaBenchError("SuiteGymEnv.step takes one action; execute chunks step by step")
         res = self.env.step(a[0])

@@ -128,6 +128,11 @@ class ActionSpec:
             row, col = map(int, np.argwhere(bad)[0])
             kind = "NaN" if math.isnan(arr[row, col]) else "inf"
             raise ActionError(f"policy returned {kind} in action {row} of the chunk, dimension {col}")
+        return arr
+
+    def check_range(self, arr: np.ndarray) -> np.ndarray:
+        """``arr`` (validated) when no entry is more than ``ACTION_RANGE_FACTOR`` times outside its bound;
+        ActionError otherwise. The episode loop checks every chunk it executes (a transport does not)."""
         limit = ACTION_RANGE_FACTOR * np.maximum(1.0, np.maximum(np.abs(self.low), np.abs(self.high)))
         wild = np.abs(arr) > limit
         if wild.any():
