@@ -14,7 +14,7 @@ RUN_KEYS = {"path": str, "name": str, "suite": str, "split": str, "label": str, 
             "protocol_fingerprint": (str, type(None)), "protocol_version": (str, type(None)), "deviations": list,
             "warnings": list, "episodes": int, "episodes_requested": (int, type(None)), "successes": int,
             "errors": int, "error_reasons": dict, "videos": int, "harness_version": (str, type(None)),
-            "git_commit": (str, type(None))}
+            "git_commit": (str, type(None)), "early_stop": (dict, type(None))}
 TABLE_KEYS = {"title", "suite", "kind", "columns", "rows", "data", "notes"}
 CELL_KEYS = {"text", "value", "lo", "hi", "n", "successes", "interval", "published"}
 NUM = (int, float, type(None))
@@ -42,7 +42,7 @@ def check_schema(doc):
     for name in doc["tables"]:
         t = doc[name]
         assert set(t) == TABLE_KEYS
-        assert t["kind"] in ("summary", "per_task", "per_subtask")
+        assert t["kind"] in ("summary", "per_task", "per_subtask", "outcomes")
         assert len(t["rows"]) == len(t["data"])
         for row, drow in zip(t["rows"], t["data"]):
             assert list(row) == t["columns"]
@@ -50,7 +50,7 @@ def check_schema(doc):
             for key, cell in drow.items():
                 if not isinstance(cell, dict):
                     continue
-                assert CELL_KEYS <= set(cell) <= CELL_KEYS | {"of"}, cell
+                assert CELL_KEYS <= set(cell) <= CELL_KEYS | {"of", "count", "outcome"}, cell
                 assert all(isinstance(cell[k], NUM) for k in ("value", "lo", "hi", "n", "successes"))
                 assert cell["interval"] in ("wilson95", "normal95", None)
                 assert cell["published"] == drow["published"]
@@ -68,7 +68,7 @@ def test_calvin_report_json_round_trip(tmp_path, capsys):
     run = calvin_run(tmp_path / "c", n=30, error_every=10, videos=False, deviations=("TinyRenderer images",))
     doc = load_report(tmp_path, [run], capsys, "--reference")
     check_schema(doc)
-    assert doc["tables"] == ["calvin", "calvin_per_subtask"]
+    assert doc["tables"] == ["calvin", "calvin_per_subtask", "calvin_outcomes"]
     info = doc["runs"][0]
     assert info["protocol_fingerprint"] == "fp1" and info["deviations"] == ["TinyRenderer images"]
     assert info["episodes"] == 30 and info["errors"] == 3
@@ -91,13 +91,19 @@ def test_calvin_report_json_round_trip(tmp_path, capsys):
     per = doc["calvin_per_subtask"]
     assert per["kind"] == "per_subtask"
     assert all(d["Success"]["interval"] == "wilson95" for d in per["data"])
+    out = doc["calvin_outcomes"]
+    assert out["kind"] == "outcomes" and info["early_stop"] is None
+    every = out["data"][0]
+    assert every["Failed subtask"] == "all" and every["N"]["value"] == 30
+    assert every["Success"]["count"] == sum(e.success and e.error is None for e in run_results)
+    assert every["Error"]["count"] == 3 and every["Error"]["outcome"] == "error"
 
 
 def test_libero_and_simpler_json(tmp_path, capsys):
     runs = libero_runs(tmp_path) + [simpler_run(tmp_path / "s")]
     doc = load_report(tmp_path, runs, capsys, "--reference")
     check_schema(doc)
-    assert doc["tables"] == ["libero", "libero_per_task", "simpler", "simpler_grasp"]
+    assert doc["tables"] == ["libero", "libero_per_task", "libero_outcomes", "simpler", "simpler_grasp", "simpler_outcomes"]
     assert {r["suite"] for r in doc["runs"]} == {"libero", "simpler"}
     lib = doc["libero"]["data"][0]
     assert lib["Spatial"]["value"] == pytest.approx(0.8)

@@ -276,6 +276,10 @@ def suite_tables(layout: ReportLayout, runs: list[Run], reference: bool = False,
         if spec.kind == "summary":
             table = _summary(spec, layout, cells, reference, ci)
             table.notes = run_notes + ([_ci_note(spec)] if ci else []) + list(spec.notes)
+        elif spec.kind == "outcomes":
+            from vla_bench.outcome import outcome_table
+
+            table = outcome_table(spec, layout, cells)
         else:
             table = _breakdown(spec, layout, cells, ci)
             table.notes = list(spec.notes)

@@ -55,16 +55,21 @@ class Table:
 
     ``kind``: ``"summary"`` (one row per method, or per method and split when ``split_column`` is set),
     ``"per_task"`` (success of every task) or ``"per_subtask"`` (chains: each subtask reached counts as an
-    attempt, the one that ended the chain as its failure). ``reference``: add the published rows.
+    attempt, the one that ended the chain as its failure) or ``"outcomes"`` (the failure breakdown: episodes
+    per outcome category of the layout's ``outcomes``, per task or, with ``group``, per value of that
+    per-episode metric, e.g. ``"failed_subtask"``, headed ``group_title``; see ``vla_bench.outcome``).
+    ``reference``: add the published rows.
     """
 
     name: str
     title: str
-    kind: Literal["summary", "per_task", "per_subtask"] = "summary"
+    kind: Literal["summary", "per_task", "per_subtask", "outcomes"] = "summary"
     columns: tuple[Column, ...] = ()
     split_column: str | None = None
     reference: bool = False
     notes: tuple[str, ...] = ()
+    group: str | None = None
+    group_title: str | None = None
 
 
 @dataclass(frozen=True)
@@ -82,7 +87,9 @@ class ReportLayout:
     ``split_groups``: optional ``((title, (split, ...)), ...)``: how ``vla-bench list SUITE`` groups the splits
     (e.g. a benchmark's standard splits and its perturbations); splits in no group are listed under "other".
     ``robustness_reference``: a CSV in ``vla_bench/reference/`` with columns ``method,split,success,source``
-    (long format): published success per split, shown beside ``vla-bench robustness`` tables."""
+    (long format): published success per split, shown beside ``vla-bench robustness`` tables.
+    ``outcomes``: the failure categories (``vla_bench.outcome.Outcome``: key, title, description) a failed
+    episode's ``metrics["outcome"]`` holds; an ``"outcomes"`` table breaks failures down by them."""
 
     tables: tuple[Table, ...]
     split_titles: dict[str, str] = field(default_factory=dict, hash=False)
@@ -93,6 +100,7 @@ class ReportLayout:
     plot_reference: tuple[str, ...] | None = None
     split_groups: tuple[tuple[str, tuple[str, ...]], ...] = ()
     robustness_reference: str | None = None
+    outcomes: tuple[Any, ...] = ()  # vla_bench.outcome.Outcome: the failure categories episodes record
 
 
 def default_layout(suite: str) -> ReportLayout:

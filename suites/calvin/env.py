@@ -32,6 +32,7 @@ import numpy as np
 
 from vla_bench.suite import EnvConfig
 from vla_bench.suites.calvin import oracle, sequences
+from vla_bench.suites.calvin.outcome import ChainOutcome
 from vla_bench.suites.calvin.protocol import ABSOLUTE_SPEC, EP_LEN, RELATIVE_SPEC
 from vla_bench.suites.calvin.sim import CAMERAS, CalvinSim
 from vla_bench.types import (ActionError, EpisodeSpec, FrameClock, LazyImages, Observation, StepResult, SubtaskResult,
@@ -84,6 +85,7 @@ class CalvinEpisodeEnv:
         self.sim = CalvinSim(scene=scene, cameras=self.cameras, image_size=config.image_size, renderer=renderer,
                              fresh_physics=fresh_physics)
         self.tasks = oracle.load_tasks()
+        self._outcome = ChainOutcome(self.tasks)  # why a chain failed (suites/calvin/outcome.py)
         self.episode: EpisodeSpec | None = None
         # counts resets and steps: a frame is readable only at its own tick. CALVIN renders every camera at every
         # 30 Hz step; rendering does not touch the physics, so frames nobody reads are skipped (core LazyImages).
@@ -113,6 +115,7 @@ class CalvinEpisodeEnv:
         obs = self.sim.reset(robot_obs, scene_obs, render=not self._lazy)
         self._info = self.sim.get_info()
         self.start_info = self._info
+        self._outcome.reset(obs["robot_obs"])
         return self._observation(obs)
 
     def step(self, action) -> StepResult:
@@ -133,6 +136,7 @@ class CalvinEpisodeEnv:
         evaluated = self.index
         name = self.subtasks[evaluated]
         changed = terminated = truncated = False
+        start = self.start_info
         if oracle.task_achieved(name, self.start_info, info, self.tasks):
             self.results.append(SubtaskResult(name, True, self.subtask_step))
             self.index += 1
@@ -144,6 +148,9 @@ class CalvinEpisodeEnv:
             self.results.append(SubtaskResult(name, False, self.subtask_step))
             truncated = True
         self.done = terminated or truncated
+        self._outcome.step(name, start, info, raw["robot_obs"], ended=truncated)
+        if changed:
+            self._outcome.subtask_started()
         completed = sum(r.success for r in self.results)
         obs = self._observation(raw)
         return StepResult(obs=obs, success=terminated, terminated=terminated, truncated=truncated,
@@ -153,9 +160,10 @@ class CalvinEpisodeEnv:
 
     def summary(self) -> dict:
         completed = sum(r.success for r in self.results)
+        failed = next((r.name for r in self.results if not r.success), None)
         return {"subtasks": list(self.results),
                 "metrics": {"subtasks_completed": completed, "chain": list(self.subtasks),
-                            "failed_subtask": next((r.name for r in self.results if not r.success), None)}}
+                            "failed_subtask": failed, **self._outcome.metrics(failed)}}
 
     def tcp_pose(self) -> tuple[np.ndarray, np.ndarray]:
         """Measured TCP position (3,) and quaternion xyzw (4,)."""

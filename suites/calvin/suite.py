@@ -13,6 +13,7 @@ import yaml
 from vla_bench.suite import Column, EnvConfig, ReportLayout, Table, check_split
 from vla_bench.suites.calvin import assets, sequences
 from vla_bench.suites.calvin import protocol as P
+from vla_bench.suites.calvin.outcome import OUTCOMES
 from vla_bench.types import Configurable, EpisodeSpec, EvalProtocol, VlaBenchError
 
 CALVIN_REPORT = ReportLayout(
@@ -23,7 +24,10 @@ CALVIN_REPORT = ReportLayout(
             Column("N", "n"),
         )),
         Table("calvin_per_subtask", "CALVIN: success per subtask", kind="per_subtask", split_column="Task"),
+        Table("calvin_outcomes", "CALVIN: why chains failed, per failed subtask", kind="outcomes",
+              split_column="Task", group="failed_subtask", group_title="Failed subtask"),
     ),
+    outcomes=OUTCOMES,
     split_titles=P.SPLIT_TITLES, reference_csv="calvin.csv", reference_split="split", chain_length=P.CHAIN_LENGTH,
     plots=("rates", "chain_length", "breakdown"), plot_reference=("UD-VLA",),
 )

@@ -23,6 +23,7 @@ from vla_bench.types import (ActionError, ActionSpec, EpisodeSpec, FrameClock, L
 from vla_bench.suites.libero import protocol as P
 from vla_bench.suites.libero import replay as R
 from vla_bench.suites.libero import tasks as T
+from vla_bench.suites.libero.outcome import GoalOutcome
 from vla_bench.suites.libero.runtime import import_libero_envs
 
 ACTION_SPEC = ActionSpec(
@@ -123,6 +124,7 @@ class LiberoEnv:
 
     def __init__(self, suite, config: EnvConfig, lazy: bool = True):
         self._opts = suite.options()
+        self._outcome = GoalOutcome()  # why an episode failed (suites/libero/outcome.py)
         self.render_size = int(self._opts["image_size"])
         cams = tuple(P.CAMERAS) if config.cameras is None else tuple(config.cameras)
         aliases = {**{k: k for k in P.CAMERAS}, **{v: k for k, v in P.CAMERAS.items()}}
@@ -229,6 +231,7 @@ class LiberoEnv:
         for i in range(P.NUM_WAIT_STEPS):
             raw, _, _, _ = env.step(list(P.DUMMY_ACTION))
         self._spec, self._steps, self._done, self._success, self._success_step = episode, 0, False, False, None
+        self._outcome.reset(env.env, raw)
         return self._observation(raw)
 
     def _reset_as_trial(self, split: str, task_id: int, k: int, seed: int) -> None:
@@ -274,6 +277,7 @@ class LiberoEnv:
         self._done = success or truncated
         if success:
             self._success, self._success_step = True, self._steps
+        self._outcome.step(self._env.env, raw, ended=self._done)
         return StepResult(
             obs=self._observation(raw), success=success, terminated=success, truncated=truncated,
             subtasks_completed=int(success), info={"reward": float(reward)},
@@ -283,7 +287,8 @@ class LiberoEnv:
         spec = self._spec
         return {
             "subtasks": [SubtaskResult(spec.task, self._success, self._steps)] if spec else [],
-            "metrics": {"steps_to_success": self._success_step},
+            "metrics": {"steps_to_success": self._success_step,
+                        **(self._outcome.metrics(self._env.env, self._success) if spec else {})},
         }
 
     def close(self) -> None:

@@ -8,6 +8,7 @@ from vla_bench.types import EpisodeSpec, EvalProtocol, VlaBenchError
 from vla_bench.suites.libero import assets as libero_assets
 from vla_bench.suites.libero import protocol as P
 from vla_bench.suites.libero import tasks as T
+from vla_bench.suites.libero.outcome import OUTCOMES
 
 
 def episode_id(task_id: int, init_index: int) -> str:
@@ -30,7 +31,9 @@ LIBERO_REPORT = ReportLayout(
                        # one column per LIBERO-PRO split; a split nobody ran has no column
                        *(Column(title, split=split) for split, title in _PRO_SPLIT_TITLES.items()))),
         Table("libero_per_task", "LIBERO: success per task", kind="per_task", split_column="Suite"),
+        Table("libero_outcomes", "LIBERO: why episodes failed, per task", kind="outcomes", split_column="Suite"),
     ),
+    outcomes=OUTCOMES,
     split_titles={**{s: t for s, (t, _) in _SUITE_COLUMNS.items()}, "libero_90": "LIBERO-90",
                   **_PRO_SPLIT_TITLES},
     reference_csv="libero.csv",

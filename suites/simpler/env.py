@@ -20,6 +20,7 @@ import numpy as np
 
 from vla_bench.suite import EnvConfig
 from vla_bench.suites.simpler.assets import use_asset_dir
+from vla_bench.suites.simpler.outcome import FlagOutcome
 from vla_bench.suites.simpler.protocol import ACTION_SPEC
 from vla_bench.suites.simpler.tasks import CAMERA, CONTROL_MODE, TASKS, BridgeTask
 from vla_bench.types import (ActionError, EpisodeSpec, FrameClock, LazyImages, Observation, StepResult, SubtaskResult,
@@ -75,6 +76,7 @@ class SimplerEpisodeEnv:
     action_spec = ACTION_SPEC
 
     def __init__(self, suite, config: EnvConfig, lazy: bool = True):
+        self._outcome = FlagOutcome()
         cameras = (CAMERA,) if config.cameras is None else tuple(config.cameras)
         unknown = [c for c in cameras if c != CAMERA]
         if unknown:
@@ -141,7 +143,9 @@ class SimplerEpisodeEnv:
         self._success = False
         self._first_success: int | None = None
         self._info = self._flags(info)
-        return self._observation(obs)
+        ob = self._observation(obs)
+        self._outcome.reset(self._info, ob)
+        return ob
 
     def step(self, action: np.ndarray) -> StepResult:
         if self._episode is None or self._done:
@@ -170,7 +174,9 @@ class SimplerEpisodeEnv:
         truncated = at_limit and not terminated
         self._done = terminated or truncated
         self._success = bool(success) if self._done else False
-        return StepResult(obs=self._observation(obs), success=self._success, terminated=terminated,
+        ob = self._observation(obs)
+        self._outcome.step(flags, ob)
+        return StepResult(obs=ob, success=self._success, terminated=terminated,
                           truncated=truncated, subtasks_completed=int(self._success), info=dict(flags))
 
     def summary(self) -> dict[str, Any]:
@@ -182,6 +188,7 @@ class SimplerEpisodeEnv:
                 # ManiSkill's is_src_obj_grasped: both fingers held the source at some step (OR over the episode)
                 "grasped": f["is_src_obj_grasped"], "consecutive_grasp": f["consecutive_grasp"],
                 "first_success_step": self._first_success, "steps": self._steps,
+                **self._outcome.metrics(f, self._success),  # why it failed (suites/simpler/outcome.py)
             },
         }
 

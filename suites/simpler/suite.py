@@ -6,6 +6,7 @@ from __future__ import annotations
 
 from vla_bench.suite import Column, EnvConfig, ReportLayout, Table, check_split
 from vla_bench.suites.simpler import protocol as P
+from vla_bench.suites.simpler.outcome import OUTCOMES
 from vla_bench.suites.simpler.tasks import EGGPLANT, OFFICIAL_EPISODES, SPLIT, TASKS, layout_of
 from vla_bench.types import Configurable, EpisodeSpec, EvalProtocol, VlaBenchError
 
@@ -24,7 +25,9 @@ SIMPLER_REPORT = ReportLayout(
               notes=("Grasp rate: the gripper held the source object at some step of the episode.",),
               columns=(*(Column(title, "flag:grasped", task=task) for task, (title, _) in _COLUMNS.items()),
                        Column("Overall", "flag:grasped", ci=False))),
+        Table("simpler_outcomes", "SimplerEnv-WidowX: why episodes failed, per task", kind="outcomes"),
     ),
+    outcomes=OUTCOMES,
     reference_csv="simpler.csv",
     plots=("rates",), plot_reference=("UD-VLA",),
 )
