@@ -53,11 +53,13 @@ def test_record_train_load_evaluate(tmp_path):
 
     run = evaluate(EvalConfig(suite="calvin", split="D_D", policy="udvla", episodes=1, tasks=["open_drawer"],
                               policy_options={"checkpoint": str(ck), "steps": 2}, workers=0, progress=False,
-                              results_dir=str(tmp_path / "results"), run_name="udvla"))
+                              results_dir=str(tmp_path / "results"), run_name="udvla",
+                              allow_train_episodes=True))  # the recorded episode: allowed, and a deviation
     rec = [json.loads(x) for x in (run / "episodes.jsonl").read_text().splitlines()]
     assert len(rec) == 1 and rec[0]["error"] is None and rec[0]["steps"] > 0
     man = json.loads((run / "manifest.json").read_text())
     assert man["policy_built"]["class"] == "UDVLAPolicy"
+    assert any("1 of 1 evaluated episodes were in the training data" in d for d in man["deviations"])
 
     from vla_bench.adapters.udvla.train_report import evaluate_bundle, heldout_table
 

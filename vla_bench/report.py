@@ -230,6 +230,9 @@ def _breakdown(spec: TableLayout, layout: ReportLayout, cells, ci: bool) -> Tabl
     return Table(spec.name, pd.DataFrame(rows), [], spec.title, data)
 
 
+DEVIATION_NOTE = ": deviations from the official protocol: "
+
+
 def _run_notes(runs: list[Run]) -> list[str]:
     notes = []
     for w in dict.fromkeys(w for r in runs for w in r.warnings):
@@ -237,7 +240,7 @@ def _run_notes(runs: list[Run]) -> list[str]:
     for r in runs:
         devs = r.manifest.get("deviations") or []
         if devs:
-            notes.append(f"{r.label} ({r.path.name}): deviations from the official protocol: " + "; ".join(devs))
+            notes.append(f"{r.label} ({r.path.name}){DEVIATION_NOTE}" + "; ".join(devs))
         floor = (r.manifest.get("policy_built") or {}).get("floor")
         if floor:  # a policy class's ``floor``: a baseline that shows what a score needs no learning (or eyes) for
             notes.append(f"{r.label} ({r.path.name}) is a floor: {floor}")
@@ -282,7 +285,7 @@ def suite_tables(layout: ReportLayout, runs: list[Run], reference: bool = False,
             table = outcome_table(spec, layout, cells)
         else:
             table = _breakdown(spec, layout, cells, ci)
-            table.notes = list(spec.notes)
+            table.notes = [n for n in run_notes if DEVIATION_NOTE in n] + list(spec.notes)  # under every table
         out.append(table)
     return out
 
