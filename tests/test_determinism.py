@@ -88,3 +88,34 @@ def test_results_independent_of_workers_order_and_resume(case, tmp_path):
     assert one == two, "1 vs 2 workers"
     assert one == rev, "in order vs reversed"
     assert one == resumed, "whole run vs resume"
+
+
+# suite -> (evaluate() arguments, images read per episode at least): a chunk-10 policy that reads its camera
+LAZY_CASES = {
+    "calvin": pytest.param(dict(suite="calvin", split="ABC_D", episodes=1), marks=[
+        pytest.mark.calvin, pytest.mark.skipif(not _have("pybullet"), reason="pybullet not installed")]),
+    "libero": pytest.param(dict(suite="libero", split="libero_spatial", episodes=1, suite_options={"image_size": 64}),
+                           marks=[pytest.mark.libero, pytest.mark.slow, pytest.mark.skipif(
+                               not _have("robosuite", "libero"), reason="LIBERO not installed")]),
+    "simpler": pytest.param(dict(suite="simpler", tasks=["PutSpoonOnTableClothInScene-v1"], episodes=1),
+                            marks=[pytest.mark.simpler, pytest.mark.slow,
+                                   pytest.mark.skipif(not _have("mani_skill"), reason="mani_skill not installed")]),
+}
+
+
+@pytest.mark.parametrize("case", list(LAZY_CASES.values()), ids=list(LAZY_CASES))
+def test_lazy_frames_give_the_same_episodes_as_reading_every_frame(case, tmp_path):
+    """Frames are rendered when read: a chunked deterministic policy that looks at its camera (one frame in 10)
+    sees the same frames, acts the same and gets the same episode as in a run whose video reads every frame."""
+    logs, keys = {}, {}
+    for name, video in (("lazy", False), ("every-frame", True)):
+        log = tmp_path / f"{name}.log"
+        cfg = EvalConfig(**case, policy="vla_bench.testing:ImageChunks", policy_options={"log": str(log)},
+                         video=video, results_dir=str(tmp_path), run_name=name, progress=False, workers=1)
+        evaluate(cfg)
+        keys[name], logs[name] = _key(_records(tmp_path / name)), log.read_text().splitlines()
+    steps = [int(line.split()[1]) for line in logs["lazy"]]
+    assert len(steps) >= 5 and steps[:3] == [0, 10, 20], steps[:5]  # one read in 10
+    assert logs["lazy"] == logs["every-frame"]
+    assert keys["lazy"] == keys["every-frame"]
+    assert list((tmp_path / "every-frame" / "videos").glob("*.mp4"))

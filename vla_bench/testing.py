@@ -329,3 +329,38 @@ class SyntheticModel(SessionPolicy):
                 a[:, s.action_spec.gripper_index] = s.action_spec.gripper_open
             out.append(a)
         return out
+
+
+class ImageChunks(SessionPolicy):
+    """A deterministic policy that looks: every ``chunk`` steps it reads every camera and returns ``chunk``
+    copies of one small action computed from the pixels (so what it sees decides where the arm goes), and
+    appends ``episode_id step sha256`` of the frames it read to ``log``. Two runs that read the same frames
+    write the same log and act identically (lazy frames vs a run whose video reads every frame)."""
+
+    name = "image-chunks"
+
+    def __init__(self, chunk: int = 10, log: str | None = None, gain: float = 0.4):
+        self.chunk, self.log, self.gain = int(chunk), log, float(gain)
+
+    def act(self, session, obs: Observation) -> np.ndarray:
+        import hashlib
+
+        spec = session.action_spec
+        a = np.zeros(spec.dim)
+        if spec.gripper_index is not None:
+            a[spec.gripper_index] = spec.gripper_open
+        digest = hashlib.sha256()
+        for name in sorted(obs.images):
+            img = np.asarray(obs.images[name])
+            digest.update(name.encode() + img.tobytes())
+            # the brightness of the image's left half against its right, of its top against its bottom
+            h, w = img.shape[:2]
+            cue = np.array([img[:, : w // 2].mean() - img[:, w // 2:].mean(),
+                            img[: h // 2].mean() - img[h // 2:].mean()]) / 32.0
+            a[:2] += self.gain * np.tanh(cue)
+        a[2] = -0.1
+        if self.log:
+            with open(self.log, "a") as f:
+                f.write(f"{session.episode.episode_id} {obs.step} {digest.hexdigest()}\n")
+        lo, hi = np.asarray(spec.low, float), np.asarray(spec.high, float)
+        return np.repeat(np.clip(a, lo, hi)[None], self.chunk, axis=0)
