@@ -265,7 +265,11 @@ def test_the_report_in_headless_chromium(tmp_path, calvin):
         browser.send("Page.navigate", url=path.resolve().as_uri())
         browser.wait_for("Page.loadEventFired")
         facts = browser.js(PAGE_FACTS)
-        assert facts["tables"] == ["table-calvin", "table-calvin_per_subtask"], facts
+        assert facts["tables"] == ["table-calvin", "table-calvin_per_subtask", "table-calvin_outcomes"], facts
+        bars = browser.js("""(() => [...document.querySelectorAll('.outcomes .obar')].map(b =>
+            [b.getBoundingClientRect().width, [...b.children].reduce((w, s) => w + s.getBoundingClientRect().width, 0)]))()""")
+        assert bars and all(full > 100 and abs(full - 2 - filled) < 3 for full, filled in bars), bars  # stacked to 100%
+        assert browser.js("document.querySelectorAll('.outcomes a.outcome-link').length") >= 1
         assert facts["rows"] > 10 and facts["published"] >= 10
         assert facts["plots"] == 3 and facts["plotsDrawn"] == 3, facts
         assert facts["videos"] == 18 and facts["preloadNone"] == 18 and facts["posters"] == 18

@@ -128,6 +128,7 @@ class Comparison:
     success: dict[str, Any] = field(default_factory=dict)
     chain: dict[str, Any] | None = None
     per_task: list[dict[str, Any]] = field(default_factory=list)
+    outcomes: dict[str, Any] | None = None  # where B's outcomes went relative to A's (vla_bench.outcome)
 
     @property
     def names(self) -> tuple[str, str]:
@@ -147,6 +148,7 @@ class Comparison:
             "protocol_fingerprint": self.a.manifest.get("protocol_fingerprint"),
             "episodes_compared": len(self.shared), "episodes_only_a": self.only_a, "episodes_only_b": self.only_b,
             "errors_in_compared": errs, "success": self.success, "chain": self.chain, "per_task": self.per_task,
+            "outcomes": self.outcomes,
             "bootstrap": {"seed": BOOTSTRAP_SEED, "resamples": BOOTSTRAP_RESAMPLES},
         })
 
@@ -213,7 +215,21 @@ def compare_runs(a: Run, b: Run) -> Comparison:
     for pa, pb in shared:
         tasks.setdefault(pa.task, []).append((pa, pb))
     cmp.per_task = [{"task": t, **paired_success(ps)} for t, ps in tasks.items()]
+    layout = layout_of(a)
+    if layout.outcomes:
+        from vla_bench.outcome import transitions
+
+        cmp.outcomes = transitions(shared, layout)
     return cmp
+
+
+def outcome_rows(c: Comparison) -> list[dict[str, Any]]:
+    """Rows: A's outcome; columns: B's outcome on the same episodes (counts); the diagonal did not move."""
+    o = c.outcomes or {}
+    cats, names = o.get("categories", []), o.get("titles", {})
+    la, lb = c.names
+    return [{f"{la} \\ {lb}": names.get(a, a), **{names.get(b, b): o["counts"][a][b] for b in cats},
+             "moved": sum(n for b, n in o["counts"][a].items() if b != a)} for a in cats if a in o.get("counts", {})]
 
 
 def compare_paths(a: str | Path, b: str | Path) -> Comparison:
@@ -295,6 +311,9 @@ def to_markdown(c: Comparison) -> str:
     parts = [f"### Compare: {lb} vs {la}\n", pd.DataFrame(summary_rows(c)).to_markdown(**md), "",
              "\n".join(f"- {n}" for n in notes(c)), "", "### Per task\n",
              pd.DataFrame(task_rows(c)).to_markdown(**md), ""]
+    if c.outcomes:
+        parts += ["### Where outcomes moved (rows: A's outcome, columns: B's on the same episodes)\n",
+                  pd.DataFrame(outcome_rows(c)).to_markdown(**md), ""]
     return "\n".join(parts)
 
 
@@ -339,6 +358,10 @@ def to_html(c: Comparison) -> str:
 
     body = (f"<h2>{_esc(lb)} vs {_esc(la)}</h2>{table_html(summary)}{notes_html(notes(c))}"
             f"<h3>Per task</h3>{_plot(c)}{table_html(per)}")
+    if c.outcomes:
+        moved = Table("compare_outcomes", pd.DataFrame(outcome_rows(c)), title="Where outcomes moved")
+        body += ("<h3>Where outcomes moved</h3><p>Rows: A's outcome of an episode; columns: B's outcome of the same "
+                 f"episode.</p>{table_html(moved)}")
     return page(f"vla-bench compare: {lb} vs {la}", body, data_json=to_json(c))
 
 

@@ -98,6 +98,9 @@ document.querySelectorAll('.filters').forEach(function (bar) {
 """
 
 
+from vla_bench.outcome import OUTCOME_CSS  # noqa: E402
+
+
 def esc(x: Any) -> str:
     return html.escape("" if x is None else str(x), quote=True)
 
@@ -111,7 +114,7 @@ def page(title: str, body: str, nav: list[tuple[str, str]] = (), data_json: str 
         data = f'<script type="application/json" id="report-data">{safe}</script>'
     return (f'<!DOCTYPE html><html lang="en"><head><meta charset="utf-8"><title>{esc(title)}</title>'
             '<meta name="viewport" content="width=device-width, initial-scale=1"><link rel="icon" href="data:,">'
-            f'<style>{CSS}</style></head><body><header><h1>{esc(title)}</h1><div class="meta">vla-bench '
+            f'<style>{CSS}{OUTCOME_CSS}</style></head><body><header><h1>{esc(title)}</h1><div class="meta">vla-bench '
             f'{esc(__version__)} &middot; built {esc(now)}</div></header>'
             + (f"<nav>{links}</nav>" if links else "") + f"<main>{body}</main>{data}<script>{JS}</script>"
             "</body></html>")
@@ -544,6 +547,9 @@ def build_html(runs: list[Run], out_path: Path, opts: HtmlOptions | None = None)
             if t.frame.empty:
                 continue
             part.append(f"<h3>{esc(t.title or t.name)}</h3>{table_html(t)}{notes_html(t.notes)}")
+        from vla_bench.outcome import outcomes_html
+
+        part.append(outcomes_html(layout, rs, tables, out_dir, video_file))  # stacked bars, links to videos
         part.append(f'<h3>Plots</h3><div class="plots">{suite_plots(layout, rs, tables, stats)}</div>')
         part.append(_errors_html(rs))
         part += [gallery_html(r, opts, out_dir, stats, embed, number[id(r)]) for r in rs]

@@ -142,5 +142,72 @@ def transitions(pairs: Iterable[tuple[Any, Any]], layout) -> dict[str, Any]:
             "counts": {a: {b: m[a][b] for b in used} for a in used if a in m}}
 
 
-__all__ = ["Outcome", "MotionWatch", "outcome_of", "categories", "titles", "outcome_table", "transitions",
+PALETTE = ("#ef6c00", "#6d4c41", "#1565c0", "#ad1457", "#00838f", "#9e9d24", "#5e35b1", "#d84315")
+FIXED = {SUCCESS: "#2e7d32", ERROR: "#8e24aa", UNKNOWN: "#bdbdbd"}
+
+
+def colours(layout) -> dict[str, str]:
+    return {**{o.key: PALETTE[i % len(PALETTE)] for i, o in enumerate(layout.outcomes)}, **FIXED}
+
+
+def outcomes_html(layout, runs: list, tables: list, out_dir, video_file, k: int = 3) -> str:
+    """The HTML report's failure breakdown: per outcomes table, a stacked bar per row (task or group) and, per
+    run and category, links to up to ``k`` episodes' videos (paths relative to the page)."""
+    import html
+    import os
+    from pathlib import Path
+
+    esc = lambda x: html.escape("" if x is None else str(x), quote=True)  # noqa: E731
+    cats, names, col = categories(layout), titles(layout), colours(layout)
+    parts = []
+    for spec, table in zip(layout.tables, tables):
+        if spec.kind != "outcomes" or not table.data:
+            continue
+        head = spec.group_title or ("Task" if spec.group is None else spec.group)
+        used = [c for c in cats if any((d.get(names[c]) or {}).get("count") for d in table.data)]
+        legend = "".join(f'<span class="okey"><i style="background:{col[c]}"></i>{esc(names[c])}</span>' for c in used)
+        rows = []
+        for d in table.data:
+            n = (d.get("N") or {}).get("value") or 0
+            segs = []
+            for c in used:
+                cnt = (d.get(names[c]) or {}).get("count") or 0
+                if cnt and n:
+                    segs.append(f'<span style="width:{100 * cnt / n:.3f}%;background:{col[c]}" '
+                                f'title="{esc(names[c])}: {cnt} of {n}"></span>')
+            label = f"{d.get('Method')} · {d.get(spec.split_column or 'Split')} · {d.get(head)}"
+            rows.append(f'<div class="orow"><div class="olabel" title="{esc(label)}">{esc(label)}</div>'
+                        f'<div class="obar">{"".join(segs)}</div><div class="on">{n}</div></div>')
+        links = []
+        for run in runs:
+            by_cat: dict[str, list] = defaultdict(list)
+            for e in sorted(run.results, key=lambda r: r.index):
+                c = outcome_of(e)
+                if c == SUCCESS:
+                    continue
+                path = video_file(run, e)
+                if path is not None and len(by_cat[c]) < k:
+                    by_cat[c].append((e, os.path.relpath(Path(path).resolve(), Path(out_dir).resolve())))
+            for c in used:
+                if by_cat.get(c):
+                    items = ", ".join(f'<a class="outcome-link" href="{esc("/".join(Path(rel).parts))}">'
+                                      f"{esc(e.episode_id)}</a>" for e, rel in by_cat[c])
+                    links.append(f'<li><i style="background:{col[c]}"></i>{esc(run.label)} ({esc(run.path.name)}), '
+                                 f"{esc(names[c])}: {items}</li>")
+        video = (f'<p class="small">Videos of up to {k} episodes per outcome (linked):</p><ul class="olinks">'
+                 f'{"".join(links)}</ul>') if links else ""
+        parts.append(f'<div class="outcomes" id="outcomes-{esc(spec.name)}"><h3>Why episodes failed: '
+                     f"{esc(spec.title)}</h3><div class=\"olegend\">{legend}</div>{''.join(rows)}{video}</div>")
+    return "".join(parts)
+
+
+OUTCOME_CSS = (".outcomes .orow{display:flex;align-items:center;gap:8px;margin:2px 0}"
+               ".outcomes .olabel{width:380px;overflow:hidden;text-overflow:ellipsis;white-space:nowrap;font-size:12px}"
+               ".outcomes .obar{flex:0 0 480px;height:14px;display:flex;background:#eee;border:1px solid #ccc}"
+               ".outcomes .obar span{display:block;height:100%}.outcomes .on{font-size:12px;color:#666}"
+               ".outcomes i{display:inline-block;width:10px;height:10px;margin:0 4px 0 10px}"
+               ".outcomes .olinks{list-style:none;padding-left:0;font-size:12px}")
+
+
+__all__ = ["outcomes_html", "OUTCOME_CSS", "Outcome", "MotionWatch", "outcome_of", "categories", "titles", "outcome_table", "transitions",
            "breakdown_rows", "OUTCOME", "MOTION", "SUCCESS", "ERROR", "UNKNOWN", "STALLED", "MOVING"]
