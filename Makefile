@@ -75,23 +75,28 @@ report: install-calvin
 	$(VENV)/bin/vla-bench report $(REPORT_RUNS) --reference --format html --out results/report
 
 # CPU recipe of docs/training.md: record the CALVIN expert on articulated first subtasks (a documented task filter),
-# train a small UD-VLA on it, evaluate it beside random and zero on the same episodes.
+# train a small UD-VLA on it, evaluate it on sequences it did not record, beside the floors on the same episodes.
 TRAIN_DIR ?= results/udvla-demo
 TRAIN_TASKS ?= open_drawer close_drawer move_slider_left move_slider_right turn_on_lightbulb turn_off_lightbulb turn_on_led turn_off_led
 TRAIN_PER_TASK ?= 10
-# the first 14 sequences per task: 10 were recorded, 4 are unseen (train_report gives both subsets)
-TRAIN_EVAL_SEL ?= $(TASK_ARGS) --episodes-per-task 14
+TRAIN_EVAL_PER_TASK ?= 4
 TRAIN_CONFIG ?= docs/train-demo.yaml
 TRAIN_STEPS_DECODE ?= 24
 TASK_ARGS = $(foreach t,$(TRAIN_TASKS),--task $(t))
+# recorded: each task's first TRAIN_PER_TASK sequences; evaluated: the next TRAIN_EVAL_PER_TASK (held out: eval
+# refuses a checkpoint's training episodes)
+TRAIN_REC_SEL ?= $(TASK_ARGS) --episode-range-per-task 0:$(TRAIN_PER_TASK)
+TRAIN_EVAL_SEL ?= $(TASK_ARGS) --episode-range-per-task $(TRAIN_PER_TASK):$(shell echo $$(($(TRAIN_PER_TASK) + $(TRAIN_EVAL_PER_TASK))))
 # chain_length=1: only each sequence's first (articulated) subtask is recorded and evaluated (a listed deviation)
 EVAL_COMMON = --suite calvin --split D_D --suite-arg chain_length=1 $(TRAIN_EVAL_SEL) --workers 2 \
 	--results-dir $(TRAIN_DIR)/eval --no-report
+# the floors, on the same episodes: what a score needs no learning (or no eyes) for
+TRAIN_FLOORS = random zero constant constant-midpoint mean-trajectory blind-udvla
+TRAIN_RUNS = $(TRAIN_DIR)/eval/udvla $(foreach f,$(TRAIN_FLOORS),$(TRAIN_DIR)/eval/$(f))
 
 train-demo-record: install-calvin assets-calvin
-	$(VENV)/bin/vla-bench record --suite calvin --split D_D --suite-arg chain_length=1 --policy calvin-expert $(TASK_ARGS) \
-		$(foreach t,$(TRAIN_TASKS),--subtask $(t)) --episodes-per-task $(TRAIN_PER_TASK) --image-size 64 \
-		--workers 2 --out $(TRAIN_DIR)/data
+	$(VENV)/bin/vla-bench record --suite calvin --split D_D --suite-arg chain_length=1 --policy calvin-expert $(TRAIN_REC_SEL) \
+		$(foreach t,$(TRAIN_TASKS),--subtask $(t)) --image-size 64 --workers 2 --out $(TRAIN_DIR)/data
 
 train-demo-train: install-all
 	$(VENV)/bin/vla-bench train udvla --data $(TRAIN_DIR)/data --out $(TRAIN_DIR)/ckpt --config $(TRAIN_CONFIG)
@@ -101,11 +106,19 @@ train-demo-eval: install-all
 		--policy-arg checkpoint=$(TRAIN_DIR)/ckpt --policy-arg steps=$(TRAIN_STEPS_DECODE)
 	$(VENV)/bin/vla-bench eval $(EVAL_COMMON) --policy random --run-name random
 	$(VENV)/bin/vla-bench eval $(EVAL_COMMON) --policy zero --run-name zero
-	$(VENV)/bin/vla-bench eval $(EVAL_COMMON) --policy vla_bench.adapters.udvla.train_report:MidpointPolicy \
-		--policy-arg checkpoint=$(TRAIN_DIR)/ckpt --run-name midpoint
+	$(VENV)/bin/vla-bench eval $(EVAL_COMMON) --policy constant --policy-arg data=$(TRAIN_DIR)/data --run-name constant
+	$(VENV)/bin/vla-bench eval $(EVAL_COMMON) --policy constant --policy-arg data=$(TRAIN_DIR)/data \
+		--policy-arg stat=midpoint --run-name constant-midpoint --label constant-midpoint
+	$(VENV)/bin/vla-bench eval $(EVAL_COMMON) --policy mean-trajectory --policy-arg data=$(TRAIN_DIR)/data \
+		--run-name mean-trajectory
+	OMP_NUM_THREADS=1 $(VENV)/bin/vla-bench eval $(EVAL_COMMON) --policy blind --policy-arg inner=udvla \
+		--policy-arg checkpoint=$(TRAIN_DIR)/ckpt --policy-arg steps=$(TRAIN_STEPS_DECODE) --run-name blind-udvla \
+		--label 'blind(udvla)'
+	$(VENV)/bin/vla-bench report $(TRAIN_RUNS) --format md --out $(TRAIN_DIR)/report
+	@for f in $(TRAIN_FLOORS); do $(VENV)/bin/vla-bench compare $(TRAIN_DIR)/eval/$$f $(TRAIN_DIR)/eval/udvla \
+		--out $(TRAIN_DIR)/compare/$$f > /dev/null || exit 1; done; echo "paired: $(TRAIN_DIR)/compare/*/compare.md"
 	OMP_NUM_THREADS=1 $(PY) -m vla_bench.adapters.udvla.train_report --data $(TRAIN_DIR)/data \
-		--checkpoint $(TRAIN_DIR)/ckpt --runs $(TRAIN_DIR)/eval/udvla $(TRAIN_DIR)/eval/random $(TRAIN_DIR)/eval/zero $(TRAIN_DIR)/eval/midpoint \
-		--png $(TRAIN_DIR)/future.png --out $(TRAIN_DIR)/report.json
+		--checkpoint $(TRAIN_DIR)/ckpt --runs $(TRAIN_RUNS) --png $(TRAIN_DIR)/future.png --out $(TRAIN_DIR)/report.json
 
 train-demo: train-demo-record train-demo-train train-demo-eval
 

@@ -283,6 +283,7 @@ def suite_tables(layout: ReportLayout, runs: list[Run], reference: bool = False,
             from vla_bench.outcome import outcome_table
 
             table = outcome_table(spec, layout, cells)
+            table.notes = [n for n in run_notes if DEVIATION_NOTE in n] + list(table.notes)
         else:
             table = _breakdown(spec, layout, cells, ci)
             table.notes = [n for n in run_notes if DEVIATION_NOTE in n] + list(spec.notes)  # under every table
