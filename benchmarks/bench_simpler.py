@@ -2,7 +2,9 @@
 
     VLA_BENCH_ASSETS=../shared/assets python benchmarks/bench_simpler.py [--tasks carrot,eggplant|all] [--steps 60]
 
-Random small actions (+-1 cm, +-0.05 rad, random gripper), one CPU env, prints a markdown table.
+Random small actions (+-1 cm, +-0.05 rad, random gripper), one CPU env, prints a markdown table. Frames are
+rendered when read: the harness rows read the camera every step, or one step in 10 (a chunk-10 policy); the bare
+ManiSkill loop renders every step.
 """
 from __future__ import annotations
 
@@ -23,7 +25,8 @@ def _actions(n: int, seed: int = 0) -> np.ndarray:
     return a.astype(np.float32)
 
 
-def bench_harness(suite, spec, render: bool, steps: int) -> dict:
+def bench_harness(suite, spec, render: bool, steps: int, read: int = 1) -> dict:
+    """``read``: the camera image is read every ``read`` steps (frames are rendered when read)."""
     t0 = time.perf_counter()
     env = suite.make_env(EnvConfig(cameras=None if render else ()))
     env.sim(spec.task)
@@ -33,7 +36,11 @@ def bench_harness(suite, spec, render: bool, steps: int) -> dict:
     reset = time.perf_counter() - t0
     t0 = time.perf_counter()
     for i, a in enumerate(_actions(steps)):
-        if env.step(a).done:
+        res = env.step(a)
+        if i % read == 0:
+            for name in res.obs.images:
+                res.obs.images[name]
+        if res.done:
             env.reset(spec)
     rate = steps / (time.perf_counter() - t0)
     env.close()
@@ -90,7 +97,10 @@ def main() -> None:
             # harness first: it sets MS_ASSET_DIR before mani_skill is imported
             h = bench_harness(suite, spec, render, args.steps)
             b = bench_bare(spec, render, args.steps)
-            rows.append((task, "RGB 640x480 + overlay" if render else "physics only", h, b))
+            rows.append((task, "RGB 640x480 + overlay, every frame read" if render else "physics only", h, b))
+            if render:
+                lazy = bench_harness(suite, spec, True, args.steps, read=10)
+                rows.append((task, "RGB 640x480 + overlay, 1 frame in 10 read", lazy, b))
     from vla_bench.suites.simpler.env import default_render_backend
 
     print(f"\nSimplerEnv speed, one env, {args.steps} random steps; {platform.machine()}, {os.cpu_count()} cores, "

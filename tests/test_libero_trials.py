@@ -231,3 +231,46 @@ def test_a_reset_that_disagrees_with_the_plan_is_an_error():
     finally:
         R._MEMO.pop((split, task_id, 0, True), None)
         env.close()
+
+
+DDP_TRIALS = tuple(range(12))
+
+
+@pytest.mark.parametrize("split,task_id", TASKS)
+def test_udvla_ddp4_preset_matches_the_live_four_process_loop(split, task_id):
+    """UD-VLA's documented evaluation (torchrun --nproc_per_node=4 evaluate_libero_emu_ddp.py): rank r builds
+    its own env, env.seed(0), and runs trials r, r+4, r+8, ... The preset reproduces each trial's layout bit for
+    bit, and it is not the single-process layout (trials 4..11 come out elsewhere)."""
+    live = {}
+    for rank in range(4):  # the four ranks, each its own env, run one after another here
+        ks = DDP_TRIALS[rank::4]
+        rows, _ = published_loop(split, task_id, 0, ks, cameras=False)
+        live.update({k: row for k, row in zip(ks, rows)})
+    suite = make_suite("libero", image_size=SIZE, protocol="udvla-ddp4")
+    single = make_suite("libero", image_size=SIZE)
+    assert suite.options()["world_size"] == 4
+    assert suite.protocol(split).deviations == single.protocol(split).deviations == ("render_size=64",)
+    assert suite.protocol(split).constants["world_size"] == 4
+    assert "world_size" not in single.protocol(split).constants  # the single-process fingerprint is unchanged
+    assert suite.protocol(split).fingerprint() != single.protocol(split).fingerprint()
+    env = suite.make_env(EnvConfig(cameras=()))
+    try:
+        run(env, suite, split, task_id, DDP_TRIALS[::-1], live)  # any order, one worker
+        moved = [k for k in DDP_TRIALS if not np.array_equal(
+            snapshot(env._env.env)["body_pos"], live[k]["snap"]["body_pos"])]
+        assert moved  # guard: the last trial run (0) differs from the others' layouts
+    finally:
+        env.close()
+    assert np.array_equal(live[4]["snap"]["body_pos"], official_trial(split, task_id, 1)["body_pos"])
+
+
+def official_trial(split, task_id, k):
+    """Trial k of the single-process loop: rank r's (j+1)-th reset equals it when j = k."""
+    rows, _ = published_loop(split, task_id, 0, range(k + 1), cameras=False)
+    return rows[k]["snap"]
+
+
+def test_world_size_is_checked_and_a_changed_one_is_a_deviation():
+    with pytest.raises(VlaBenchError, match="world_size"):
+        make_suite("libero", world_size=0)
+    assert make_suite("libero", world_size=2).protocol("libero_goal").deviations == ("world_size=2",)

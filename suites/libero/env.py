@@ -235,22 +235,24 @@ class LiberoEnv:
         return self._observation(raw)
 
     def _reset_as_trial(self, split: str, task_id: int, k: int, seed: int) -> None:
-        """``reset()`` as the published loop's reset k: same RNG state, same property-sampler count.
+        """``reset()`` as the published loop's reset before trial k: same RNG state, same property-sampler count.
 
         Leaves the global RNG where the published loop has it after reset k (the env draws nothing more
         until the next reset), so a policy sees the same numpy.random stream at the start of episode k."""
         hard = self._opts["hard_reset"]
         plan = R.plan_for(split, task_id, seed, hard)
         inner = self._env.env
+        # In a W-process loop (udvla-ddp4) trial k is the (k // W + 1)-th reset of its process's env.
+        j = k // int(self._opts.get("world_size", 1))
         for _ in range(2):
-            inner.object_property_initializers = self._property_samplers * int(plan.loads[k])
-            np.random.set_state(plan.state(k))
+            inner.object_property_initializers = self._property_samplers * int(plan.loads[j])
+            np.random.set_state(plan.state(j))
             self._env.reset()
             if not hard:
                 return  # soft reset (deviation): model carry-over between episodes is not replayed
             per = len(self._property_samplers)
             loads_after = len(inner.object_property_initializers) // per if per else 0
-            if plan.matches(k + 1, np.random.get_state()) and loads_after == plan.loads[k + 1]:
+            if plan.matches(j + 1, np.random.get_state()) and loads_after == plan.loads[j + 1]:
                 return
             if plan.method == "official":
                 break

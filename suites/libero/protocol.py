@@ -34,7 +34,13 @@ RENDER_SIZE = 256
 PRESETS = {
     "openvla": 0,  # OpenVLA run_libero_eval.py and UD-VLA evaluate_libero_emu.py: env.seed(0)
     "openpi": 7,  # openpi examples/libero/main.py: env.seed(args.seed), seed = 7
+    # UD-VLA's documented run: torchrun --nproc_per_node=4 evaluate_libero_emu_ddp.py (release 97756cc,
+    # reference/RoboVLMs/eval/libero/): each rank builds its own env per task, env.seed(0), and runs trials
+    # range(50)[rank::4], so trial k is its rank's (k // 4 + 1)-th reset.
+    "udvla-ddp4": 0,
 }
+# Preset -> processes of the published loop (trial k runs in process k % world_size, after k // world_size resets)
+WORLD_SIZES = {"openvla": 1, "openpi": 1, "udvla-ddp4": 4}
 DEFAULT_PROTOCOL = "openvla"
 ENV_SEED = PRESETS[DEFAULT_PROTOCOL]
 EPISODE_LAYOUT = (
@@ -61,7 +67,8 @@ def package_versions() -> dict[str, str]:
     return out
 
 
-def deviations(image_size: int, hard_reset: bool, env_seed: int, protocol: str = DEFAULT_PROTOCOL) -> tuple[str, ...]:
+def deviations(image_size: int, hard_reset: bool, env_seed: int, protocol: str = DEFAULT_PROTOCOL,
+               world_size: int | None = None) -> tuple[str, ...]:
     """Names of the non-official options in force (empty under the official settings of the preset)."""
     out = []
     if image_size != RENDER_SIZE:
@@ -70,6 +77,8 @@ def deviations(image_size: int, hard_reset: bool, env_seed: int, protocol: str =
         out.append("soft_reset")
     if env_seed != PRESETS[protocol]:
         out.append(f"env_seed={env_seed}")
+    if world_size is not None and world_size != WORLD_SIZES[protocol]:
+        out.append(f"world_size={world_size}")
     return tuple(out)
 
 
@@ -88,6 +97,14 @@ def make_protocol(split: str, options: dict[str, Any], checksums: dict[str, str]
         "env_seed_calls": "once per task env, before trial 0 (numpy.random.seed)",
         "episode_layout": EPISODE_LAYOUT,
         "rng_replay_format": REPLAY_FORMAT,
+        **({"world_size": options["world_size"],
+            "episode_layout": f"episode k = trial k of the published {options['world_size']}-process loop: process "
+                              f"k % {options['world_size']} builds one env per task, env.seed(env_seed) once, runs "
+                              f"trials k % {options['world_size']}, k % {options['world_size']} + "
+                              f"{options['world_size']}, ...: trial k is its (k // {options['world_size']} + 1)-th "
+                              "reset (hard reset), then set_init_state(init_states[k]); the RNG state and LIBERO's "
+                              "property-sampler count before that reset are replayed"}
+           if options.get("world_size", 1) != 1 else {}),
         "cameras": list(CAMERAS),
         "camera_names_robosuite": list(CAMERAS.values()),
         "render_size": options["image_size"],
@@ -119,6 +136,7 @@ def make_protocol(split: str, options: dict[str, Any], checksums: dict[str, str]
         control_hz=float(CONTROL_FREQ),
         max_steps={t: MAX_STEPS[split] for t in tasks},
         constants=constants,
-        deviations=deviations(options["image_size"], options["hard_reset"], options["env_seed"], options["protocol"]),
+        deviations=deviations(options["image_size"], options["hard_reset"], options["env_seed"], options["protocol"],
+                              options.get("world_size")),
         asset_checksums=checksums,
     )
