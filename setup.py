@@ -8,6 +8,8 @@ for pkg, folder in ROOTS.items():
     packages += [f"{pkg}.{p}" for p in find_packages(folder)]
 
 # The published reference rows (vla_bench/reference/*.csv) are package data: a non-editable install has them.
+# The folder is listed as a (data-only) package, so setuptools does not warn that it would be ignored.
+packages.append("vla_bench.reference")
 setup(packages=packages, package_dir=ROOTS, include_package_data=True,
-      package_data={"vla_bench": ["reference/*.csv", "reference/README.md"],
+      package_data={"vla_bench.reference": ["*.csv", "README.md"],
                     **{f"vla_bench.suites.{s}": ["*.manifest.json"] for s in ("calvin", "simpler", "libero")}})

@@ -163,7 +163,7 @@ class LiberoEnv:
             camera_names=[P.CAMERAS[c] for c in self.cameras] or ["agentview"],
             camera_heights=self.render_size,
             camera_widths=self.render_size,
-            control_freq=P.CONTROL_FREQ,
+            control_freq=P.CONTROL_HZ,
             controller=P.CONTROLLER,
             hard_reset=self._opts["hard_reset"],
         )

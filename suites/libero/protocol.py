@@ -4,7 +4,6 @@ from __future__ import annotations
 from importlib import metadata
 from typing import Any
 
-from vla_bench.suites.libero.replay import PLAN_FORMAT as REPLAY_FORMAT
 from vla_bench.suites.libero.tasks import PRO_FAMILIES, PRO_SPLITS, base_split, family
 from vla_bench.types import EvalProtocol
 
@@ -25,6 +24,8 @@ PRO_INSTRUCTION = (
     "the BDDL's (:language ...) line where it differs from the base task's (LIBERO-PRO's runner prompts with "
     "env.language_instruction), else the base split's instruction"
 )
+# Format of replay.py's cached reset plans: bump when what a plan means changes (part of the fingerprint).
+REPLAY_FORMAT = 1
 NUM_WAIT_STEPS = 10
 DUMMY_ACTION = (0.0, 0.0, 0.0, 0.0, 0.0, 0.0, -1.0)  # hold still, gripper open
 NUM_INIT_STATES = 50
@@ -48,7 +49,7 @@ EPISODE_LAYOUT = (
     "(hard reset), set_init_state(init_states[k]); NumPy's global RNG state and LIBERO's property-sampler count "
     "before reset k are replayed, so the fixture layout does not depend on worker, order or policy"
 )
-CONTROL_FREQ = 20
+CONTROL_HZ = 20
 CONTROLLER = "OSC_POSE"
 TASK_ORDER_INDEX = 0
 # Our camera key -> robosuite camera name.
@@ -113,7 +114,7 @@ def make_protocol(split: str, options: dict[str, Any], checksums: dict[str, str]
         "msaa": "MuJoCo default (offsamples=4)",
         "hard_reset": options["hard_reset"],
         "controller": CONTROLLER,
-        "control_freq": CONTROL_FREQ,
+        "control_freq": CONTROL_HZ,  # the key keeps its name: it is part of the fingerprint
         "success": "LIBERO check_success (BDDL goal conjunction); the first step where it holds ends the episode",
         "proprio": "eef_pos(3) + axis_angle(eef_quat)(3) + gripper_qpos(2)",
         "reset_policy_each_subtask": False,
@@ -133,7 +134,7 @@ def make_protocol(split: str, options: dict[str, Any], checksums: dict[str, str]
         suite="libero",
         split=split,
         version=VERSION,
-        control_hz=float(CONTROL_FREQ),
+        control_hz=float(CONTROL_HZ),
         max_steps={t: MAX_STEPS[split] for t in tasks},
         constants=constants,
         deviations=deviations(options["image_size"], options["hard_reset"], options["env_seed"], options["protocol"],

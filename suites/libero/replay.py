@@ -35,9 +35,9 @@ from typing import Any
 
 import numpy as np
 
+from vla_bench.suites.libero import protocol as P
 from vla_bench.types import VlaBenchError
 
-PLAN_FORMAT = 1  # bump when what a plan means changes
 _MEMO: dict[tuple, "ResetPlan"] = {}
 
 
@@ -96,7 +96,6 @@ def cache_root() -> Path:
 
 def _scratch_env(bddl_file: str, hard_reset: bool):
     """Physics only (no camera, no GL): cameras and rendering draw nothing from the RNG."""
-    from vla_bench.suites.libero import protocol as P
     from vla_bench.suites.libero.runtime import import_libero_envs
 
     import_libero_envs()
@@ -104,7 +103,7 @@ def _scratch_env(bddl_file: str, hard_reset: bool):
 
     return ControlEnv(
         bddl_file_name=bddl_file, camera_names=["agentview"], use_camera_obs=False,
-        has_offscreen_renderer=False, control_freq=P.CONTROL_FREQ, controller=P.CONTROLLER,
+        has_offscreen_renderer=False, control_freq=P.CONTROL_HZ, controller=P.CONTROLLER,
         hard_reset=hard_reset,
     )
 
@@ -163,10 +162,8 @@ def compute_plan(bddl_file: str, seed: int, n: int, hard_reset: bool = True, met
 
 
 def _cache_path(split: str, task_id: int, seed: int, hard_reset: bool, n: int, bddl_sha: str) -> Path:
-    from vla_bench.suites.libero.protocol import package_versions
-
-    key = {"format": PLAN_FORMAT, "split": split, "task_id": task_id, "bddl_sha256": bddl_sha, "seed": seed,
-           "hard_reset": hard_reset, "n": n, "versions": package_versions()}
+    key = {"format": P.REPLAY_FORMAT, "split": split, "task_id": task_id, "bddl_sha256": bddl_sha, "seed": seed,
+           "hard_reset": hard_reset, "n": n, "versions": P.package_versions()}
     digest = hashlib.sha256(json.dumps(key, sort_keys=True).encode()).hexdigest()[:16]
     mode = "hard" if hard_reset else "soft"
     return cache_root() / f"{split}_t{task_id:02d}_seed{seed}_{mode}_n{n}_{digest}.npz"
