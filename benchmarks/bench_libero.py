@@ -112,6 +112,7 @@ def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--steps", type=int, default=15, help="policy steps per rendered row")
     ap.add_argument("--physics-steps", type=int, default=100, help="policy steps per physics-only row")
+    ap.add_argument("--lazy-only", action="store_true", help="only the frames-read rows and the episode cost")
     args = ap.parse_args()
     rng = np.random.default_rng(0)
     both = ["agentview", "robot0_eye_in_hand"]
@@ -121,22 +122,25 @@ def main() -> None:
         rows.append((name, build, reset, rate, ", ".join(dev) or "official"))
         print(f"  {name}: {rate:.2f} steps/s", flush=True)
 
-    add("bare LIBERO loop, 256 px, both cameras", *bare_loop(256, both, args.steps, rng))
+    add("bare LIBERO loop, 256 px, both cameras (renders every step)", *bare_loop(256, both, args.steps, rng))
     add("harness, 256 px, both cameras (official), every frame read", *harness({}, EnvConfig(), args.steps, rng))
     add("harness, 256 px, both cameras (official), 1 frame in 10 read",
         *harness({}, EnvConfig(), 10 * args.steps, rng, read=10))
-    add("harness, 256 px, agentview only", *harness({}, EnvConfig(cameras=("agentview",)), args.steps, rng))
-    add("harness, 256 px, wrist only", *harness({}, EnvConfig(cameras=("wrist",)), args.steps, rng))
-    add("harness, 256 px rendered, resized to 224", *harness({}, EnvConfig(image_size=224), args.steps, rng))
-    add("harness, rendered at 224 px, both", *harness({"image_size": 224}, EnvConfig(), args.steps, rng))
-    add("harness, rendered at 128 px, both", *harness({"image_size": 128}, EnvConfig(), args.steps, rng))
-    add("harness, soft reset (no model rebuild), both", *harness({"hard_reset": False}, EnvConfig(), args.steps, rng))
-    add("bare LIBERO loop, no camera obs", *bare_loop(256, [], args.physics_steps, rng))
-    add("harness, no cameras (no GL context)", *harness({}, EnvConfig(cameras=()), args.physics_steps, rng))
-    add("harness, no cameras, privileged state", *harness({}, EnvConfig(cameras=(), privileged=True),
-                                                           args.physics_steps, rng))
+    if not args.lazy_only:
+        add("harness, 256 px, agentview only", *harness({}, EnvConfig(cameras=("agentview",)), args.steps, rng))
+        add("harness, 256 px, wrist only", *harness({}, EnvConfig(cameras=("wrist",)), args.steps, rng))
+        add("harness, 256 px rendered, resized to 224", *harness({}, EnvConfig(image_size=224), args.steps, rng))
+        add("harness, rendered at 224 px, both", *harness({"image_size": 224}, EnvConfig(), args.steps, rng))
+        add("harness, rendered at 128 px, both", *harness({"image_size": 128}, EnvConfig(), args.steps, rng))
+        add("harness, soft reset (no model rebuild), both",
+            *harness({"hard_reset": False}, EnvConfig(), args.steps, rng))
+        add("bare LIBERO loop, no camera obs", *bare_loop(256, [], args.physics_steps, rng))
+        add("harness, no cameras (no GL context)", *harness({}, EnvConfig(cameras=()), args.physics_steps, rng))
+        add("harness, no cameras, privileged state", *harness({}, EnvConfig(cameras=(), privileged=True),
+                                                               args.physics_steps, rng))
     gl = os.environ.get("MUJOCO_GL")
-    print(f"\n### LIBERO speed (MUJOCO_GL={gl}, {os.cpu_count()} CPUs, one process)\n")
+    load = ", ".join(f"{x:.2f}" for x in os.getloadavg())
+    print(f"\n### LIBERO speed (MUJOCO_GL={gl}, {os.cpu_count()} CPUs, one process, load average {load})\n")
     print("| configuration | build s | reset s | steps/s | ms/step | protocol |")
     print("|---|---|---|---|---|---|")
     for name, build, reset, rate, dev in rows:

@@ -104,7 +104,8 @@ def main() -> None:
     from vla_bench.suites.simpler.env import default_render_backend
 
     print(f"\nSimplerEnv speed, one env, {args.steps} random steps; {platform.machine()}, {os.cpu_count()} cores, "
-          f"render_backend={default_render_backend()!r} (first RGB create includes renderer start-up)\n")
+          f"render_backend={default_render_backend()!r}, load average "
+          f"{', '.join(f'{x:.2f}' for x in os.getloadavg())} (first RGB create includes renderer start-up)\n")
     print("| task | mode | harness steps/s | bare ManiSkill steps/s | harness/bare | create s (h / bare) "
           "| reset s (h / bare) |")
     print("|---|---|---|---|---|---|---|")
