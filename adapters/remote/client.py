@@ -186,7 +186,9 @@ class RemotePolicy(BasePolicy):
             if status in (401, 403):
                 raise RemotePolicyError(f"server at {self.url} refused the connection (HTTP {status}): "
                                         "wrong or missing api_key") from exc
-            raise RemotePolicyError(f"server at {self.url} refused the WebSocket handshake (HTTP {status})") from exc
+            body = (exc.response.body or b"").decode("utf-8", "replace").strip().splitlines()[:1]
+            raise RemotePolicyError(f"server at {self.url} refused the WebSocket handshake (HTTP {status})"
+                                    + (f": {body[0][:200]}" if body else "")) from exc
         try:
             first = ws.recv(timeout=self.timeout)
         except TimeoutError as exc:

@@ -10,7 +10,14 @@ so the event loop keeps answering ``/healthz``, pings and other clients while a 
 times out drops its connection, so a late reply is never read as the answer to a later request.
 
 Limits: frames over ``max_frame_mb`` (default 16 MB: four 640x480 camera images and change) are refused
-and the connection closed (1009); at most ``max_queue`` frames are buffered per connection. Any error (bad
+and the connection closed (1009); at most ``max_queue`` frames (default 1) are buffered per connection beyond
+the one being answered (then the server stops reading that socket: TCP back-pressure), and at most
+``max_connections`` (default 32) connections are open at once (more get HTTP 503). So the server's memory
+stays under idle + ``max_connections x (max_queue + 3) x max_frame_mb`` (decoded, queued, being parsed, and
+the allocator's slack); README.md of this package has the measurement. With an API key, an address that sends ``max_key_failures``
+wrong keys (default 5) within a minute is locked out for ``lockout_s`` seconds (HTTP 429, key not even
+compared), each wrong key is answered after a growing delay, and refusals are logged at most once per 10 s
+per address (with a count). Any error (bad
 frame, wrong-shaped observation, policy exception, invalid action) is sent to that client as a one-line
 text frame and its connection is closed with code 1011; the traceback goes to the server log only. Log
 lines carry a timestamp and the client address, refused keys included. ``/healthz`` answers 503 when a
@@ -58,18 +65,71 @@ class _Connection:
         return f"c{self.id}"
 
 
+class _KeyGuard:
+    """Wrong API keys per client address: a growing delay, a lock-out after ``limit`` within ``window`` s, and
+    log lines at most once per ``log_every`` s per address (the rest counted into the next line)."""
+
+    def __init__(self, limit: int = 5, lockout_s: float = 60.0, window: float = 60.0, log_every: float = 10.0):
+        self.limit, self.lockout_s, self.window, self.log_every = limit, lockout_s, window, log_every
+        self.fails: dict[str, list[float]] = {}
+        self.locked: dict[str, float] = {}
+        self.unlogged: dict[str, int] = {}
+        self.logged_at: dict[str, float] = {}
+
+    def locked_for(self, addr: str, now: float) -> float:
+        until = self.locked.get(addr, 0.0)
+        if until <= now:
+            self.locked.pop(addr, None)
+            return 0.0
+        return until - now
+
+    def failed(self, addr: str, now: float) -> float:
+        """Record a wrong key; returns the delay before answering it."""
+        recent = [t for t in self.fails.get(addr, []) if now - t < self.window] + [now]
+        self.fails[addr] = recent
+        if len(recent) >= self.limit:
+            self.locked[addr] = now + self.lockout_s
+            self.fails.pop(addr, None)
+            self.log(addr, now, f"{len(recent)} wrong API keys within {self.window:.0f} s: locked out for "
+                                f"{self.lockout_s:.0f} s (HTTP 429)", force=True)
+        else:
+            self.log(addr, now, "missing or wrong API key (401)")
+        return min(0.05 * 2 ** (len(recent) - 1), 2.0)
+
+    def log(self, addr: str, now: float, what: str, force: bool = False) -> None:
+        if not force and now - self.logged_at.get(addr, -1e9) < self.log_every:
+            self.unlogged[addr] = self.unlogged.get(addr, 0) + 1
+            return
+        more = self.unlogged.pop(addr, 0)
+        log.warning("refused %s: %s%s", addr, what, f" ({more} more refusals not logged)" if more else "")
+        self.logged_at[addr] = now
+        if len(self.logged_at) > 10000:  # many addresses: forget the oldest
+            for a in sorted(self.logged_at, key=self.logged_at.get)[:5000]:
+                self.logged_at.pop(a, None)
+                self.fails.pop(a, None)
+
+
 class PolicyServer:
     def __init__(self, policy: Any, host: str = "127.0.0.1", port: int = 8000, api_key: str | None = None,
                  metadata: dict[str, Any] | None = None, action_spec: ActionSpec | None = None,
                  obs_map: dict[str, str] | None = None, announce: bool = False, max_batch: int = 8,
-                 max_wait_ms: float = 2.0, max_frame_mb: float = 16.0, max_queue: int = 4,
-                 hung_after: float = 300.0):
+                 max_wait_ms: float = 2.0, max_frame_mb: float = 16.0, max_queue: int = 1,
+                 hung_after: float = 300.0, max_connections: int = 32, max_key_failures: int = 5,
+                 lockout_s: float = 60.0):
         self.announce = announce
         policy = as_policy(policy, getattr(policy, "name", type(policy).__name__))
         self.policy, self.host, self.port, self.api_key = policy, host, port, api_key or None
         if max_frame_mb <= 0:
             raise VlaBenchError(f"--max-frame-mb must be positive, got {max_frame_mb}")
+        if max_connections < 1 or max_queue < 1:
+            raise VlaBenchError(f"--max-connections and --max-queue must be >= 1, got {max_connections} and "
+                                f"{max_queue}")
+        if max_key_failures < 1 or lockout_s < 0:
+            raise VlaBenchError(f"--max-key-failures must be >= 1 and --lockout-s >= 0, got {max_key_failures} "
+                                f"and {lockout_s}")
         self.max_size, self.max_queue, self.hung_after = int(max_frame_mb * (1 << 20)), max_queue, hung_after
+        self.max_connections, self._open = max_connections, 0
+        self.keys = _KeyGuard(max_key_failures, lockout_s)
         self.batcher = Batcher(policy, max_batch, max_wait_ms)
         self._drain_task: asyncio.Task | None = None
         self._busy_since: float | None = None
@@ -118,7 +178,7 @@ class PolicyServer:
 
     @property
     def url(self) -> str:
-        return f"ws://{self.host}:{self.port}"
+        return f"ws://{_host_in_url(self.host)}:{self.port}"
 
     async def _main(self) -> None:
         import websockets.asyncio.server as ws_server
@@ -126,7 +186,7 @@ class PolicyServer:
         self._loop, self._stop = asyncio.get_running_loop(), asyncio.Event()
         try:
             server = await ws_server.serve(self._handler, self.host, self.port, compression=None,
-                                           max_size=self.max_size, max_queue=self.max_queue,
+                                           max_size=self.max_size, max_queue=(self.max_queue, 0),
                                            process_request=self._process_request)
         except OSError as exc:
             self._error = exc
@@ -143,7 +203,7 @@ class PolicyServer:
             await server.wait_closed()
 
     # ------------------------------------------------------------------ HTTP side
-    def _process_request(self, connection, request):
+    async def _process_request(self, connection, request):
         if request.path == "/healthz":
             now = time.monotonic()
             last = "never" if self._last_ok is None else f"{now - self._last_ok:.1f} s ago"
@@ -153,16 +213,33 @@ class PolicyServer:
                                           f"last successful call {last}\n")
             return connection.respond(http.HTTPStatus.OK, f"OK; last successful call {last}\n")
         if self.api_key is not None:
+            addr = _address(connection.remote_address)
+            now = time.monotonic()
+            wait = self.keys.locked_for(addr, now)
+            if wait:
+                self.keys.log(addr, now, f"locked out for {wait:.0f} s more after repeated wrong API keys (429)")
+                return connection.respond(http.HTTPStatus.TOO_MANY_REQUESTS,
+                                          f"too many wrong API keys from {addr}; retry in {wait:.0f} s\n")
             given = request.headers.get("Authorization", "")
             if not hmac.compare_digest(given.encode(), f"Api-Key {self.api_key}".encode()):
-                log.warning("refused %s: missing or wrong API key (401)", connection.remote_address)
+                await asyncio.sleep(self.keys.failed(addr, now))  # back-off: a guess costs more and more
                 return connection.respond(http.HTTPStatus.UNAUTHORIZED, "missing or wrong API key\n")
+        if self._open >= self.max_connections:
+            log.warning("refused %s: %d connections open (--max-connections) (503)", connection.remote_address,
+                        self._open)
+            return connection.respond(http.HTTPStatus.SERVICE_UNAVAILABLE,
+                                      f"server busy: {self._open} connections open, the most it takes "
+                                      f"(--max-connections {self.max_connections})\n")
         return None
 
     # ------------------------------------------------------------------ WebSocket side
     async def _handler(self, websocket) -> None:
         import websockets
 
+        if self._open >= self.max_connections:  # handshakes that passed the check together
+            await websocket.close(code=1013, reason="server busy: too many connections; try again later")
+            return
+        self._open += 1
         conn = _Connection(self.action_spec, websocket.remote_address)
         log.info("connection %d from %s opened", conn.id, websocket.remote_address)
         try:
@@ -170,7 +247,9 @@ class PolicyServer:
             while True:
                 frame = await websocket.recv()
                 start = time.monotonic()
-                reply = await self._answer(conn, frame)
+                answer = self._answer(conn, frame)
+                del frame  # _answer drops it once decoded: a waiting request holds one copy of its images
+                reply = await answer
                 await websocket.send(reply)
                 conn.prev_total_ms = (time.monotonic() - start) * 1000
         except websockets.ConnectionClosed as exc:
@@ -186,12 +265,14 @@ class PolicyServer:
             except websockets.ConnectionClosed:
                 pass
         finally:
+            self._open -= 1
             self._end_session(conn)
 
     async def _answer(self, conn: _Connection, frame: Any) -> bytes:
         if isinstance(frame, str):
             raise P.ProtocolError("expected a binary msgpack frame, got a text frame")
         msg = P.unpackb(frame)
+        del frame
         if not isinstance(msg, dict):
             raise P.ProtocolError(f"a frame must be a msgpack map, got {type(msg).__name__}")
         loop = asyncio.get_running_loop()
@@ -199,8 +280,10 @@ class PolicyServer:
             ack = await loop.run_in_executor(self._executor, self._control, conn, msg)
             return P.packb({P.ACK: ack})
         obs = P.observation_from_wire(msg, self.obs_map)
+        reset = bool(msg.get("reset", False))
+        del msg  # the images are copied into obs; the decoded frame goes now, not after the batch
         t0 = time.monotonic()
-        if bool(msg.get("reset", False)) or conn.session is None:
+        if reset or conn.session is None:
             conn.episode = self._synthetic_episode(conn, obs.instruction)
             await loop.run_in_executor(self._executor, self._start_session, conn)
         fut = loop.create_future()
@@ -289,26 +372,47 @@ def _describe(exc: BaseException) -> str:
     return f"policy error: {type(exc).__name__}: {exc}".splitlines()[0]
 
 
+def _host_in_url(host: str) -> str:
+    """An IPv6 address in brackets (``ws://[::1]:8000``), anything else as it is."""
+    return f"[{host}]" if ":" in host and not host.startswith("[") else host
+
+
+def _address(remote: Any) -> str:
+    """The client's IP address (the key guard counts per address, not per port)."""
+    if isinstance(remote, (tuple, list)) and remote:
+        return str(remote[0])
+    return str(remote)
+
+
+def is_loopback(host: str) -> bool:
+    try:
+        return host == "localhost" or ipaddress.ip_address(host.strip("[]")).is_loopback
+    except ValueError:
+        return False
+
+
 def serve(policy: Any, host: str = "127.0.0.1", port: int = 8000, api_key: str | None = None,
           metadata: dict[str, Any] | None = None, action_spec: ActionSpec | None = None,
-          obs_map: dict[str, str] | None = None, **limits: Any) -> None:
-    """Serve ``policy`` until interrupted. Prints ``serving <policy> on ws://host:port`` once bound."""
+          obs_map: dict[str, str] | None = None, allow_no_key: bool = False, **limits: Any) -> None:
+    """Serve ``policy`` until interrupted. Prints ``serving <policy> on ws://host:port`` once bound. A
+    non-loopback ``host`` without ``api_key`` is refused unless ``allow_no_key``."""
+    check_exposure(host, api_key, allow_no_key)
     server = PolicyServer(policy, host, port, api_key, metadata, action_spec, obs_map, announce=True, **limits)
-    _warn_if_exposed(host, server.api_key)
     try:
         server.serve_forever()
     except KeyboardInterrupt:
         pass
 
 
-def _warn_if_exposed(host: str, api_key: str | None) -> None:
-    try:
-        loopback = host == "localhost" or ipaddress.ip_address(host).is_loopback
-    except ValueError:
-        loopback = False
-    if not loopback and not api_key:
-        log.warning("serving on %s without an API key: anyone who can reach this address can use the policy",
-                    host)
+def check_exposure(host: str, api_key: str | None, allow_no_key: bool = False) -> None:
+    if is_loopback(host) or api_key:
+        return
+    if not allow_no_key:
+        raise VlaBenchError(f"refusing to serve on {host} without an API key: anyone who can reach it could use "
+                            "the policy. Set $VLA_BENCH_API_KEY or pass --api-key-file FILE (clients pass "
+                            "api_key), serve on 127.0.0.1, or pass --allow-no-key if this network is yours alone")
+    log.warning("serving on %s without an API key (--allow-no-key): anyone who can reach it can use the policy",
+                host)
 
 
 # ------------------------------------------------------------------ CLI
@@ -319,8 +423,12 @@ def add_serve_arguments(parser: argparse.ArgumentParser) -> argparse.ArgumentPar
                         help="policy constructor option (repeatable)")
     parser.add_argument("--host", default="127.0.0.1", help="bind address (default loopback only)")
     parser.add_argument("--port", type=int, default=8000, help="TCP port (0 = any free port)")
-    parser.add_argument("--api-key", default=os.environ.get("VLA_BENCH_API_KEY"),
-                        help="require 'Authorization: Api-Key KEY' (default $VLA_BENCH_API_KEY)")
+    parser.add_argument("--api-key", default=None,
+                        help="require 'Authorization: Api-Key KEY'; visible to every user in ps, so prefer "
+                             "$VLA_BENCH_API_KEY (the default) or --api-key-file")
+    parser.add_argument("--api-key-file", metavar="FILE", help="read the API key from FILE (first line)")
+    parser.add_argument("--allow-no-key", action="store_true",
+                        help="serve on a non-loopback address without an API key (refused otherwise)")
     parser.add_argument("--action-dim", type=int, default=None,
                         help="action size for clients that send no action spec (default: LIBERO's 7, [-1, 1])")
     parser.add_argument("--obs-key", action="append", default=[], metavar="WIRE=TARGET",
@@ -334,13 +442,44 @@ def add_serve_arguments(parser: argparse.ArgumentParser) -> argparse.ArgumentPar
                         help="largest frame accepted, in MB (default 16: four 640x480 images and change)")
     parser.add_argument("--hung-after", type=float, default=300.0,
                         help="/healthz reports the policy hung when one call runs longer (seconds)")
+    parser.add_argument("--max-connections", type=int, default=32,
+                        help="connections open at once; more get HTTP 503 (default 32)")
+    parser.add_argument("--max-queue", type=int, default=1,
+                        help="frames buffered per connection beyond the one being answered; then reading "
+                             "that socket pauses (default 1)")
+    parser.add_argument("--max-key-failures", type=int, default=5,
+                        help="wrong API keys from one address within a minute before it is locked out (default 5)")
+    parser.add_argument("--lockout-s", type=float, default=60.0,
+                        help="how long such an address is refused with HTTP 429 (default 60 s)")
     return parser
 
 
-def serve_main(args: argparse.Namespace) -> int:
-    from vla_bench.registry import make_policy, parse_options
+def api_key_from(args: argparse.Namespace) -> str | None:
+    """The key from --api-key-file, --api-key (warned about: ps shows it) or $VLA_BENCH_API_KEY."""
+    if args.api_key_file:
+        try:
+            text = open(args.api_key_file, encoding="utf-8").read()
+        except OSError as exc:
+            raise VlaBenchError(f"cannot read --api-key-file {args.api_key_file}: {exc.strerror or exc}") from None
+        key = text.splitlines()[0].strip() if text.strip() else ""
+        if not key:
+            raise VlaBenchError(f"--api-key-file {args.api_key_file} is empty")
+        return key
+    if args.api_key:
+        log.warning("--api-key on the command line is visible to every user of this machine (ps, /proc); "
+                    "set $VLA_BENCH_API_KEY or pass --api-key-file FILE instead")
+        return args.api_key
+    return os.environ.get("VLA_BENCH_API_KEY") or None
 
-    policy = make_policy(args.policy, **parse_options(args.policy_arg, "policy option"))
+
+def serve_main(args: argparse.Namespace) -> int:
+    from vla_bench.registry import make_policy, parse_options, secret_options
+
+    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(levelname)s %(name)s: %(message)s")
+    key = api_key_from(args)
+    check_exposure(args.host, key, args.allow_no_key)  # before the policy loads: a refusal costs nothing
+    policy = make_policy(args.policy, **parse_options(args.policy_arg, "policy option",
+                                                      secret_options("policy", args.policy)))
     spec = None
     if args.action_dim is not None:
         if args.action_dim < 1:
@@ -355,10 +494,10 @@ def serve_main(args: argparse.Namespace) -> int:
         obs_map[wire] = target
     if not 0 <= args.port <= 65535:
         raise VlaBenchError(f"--port must be in 0..65535, got {args.port}")
-    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(levelname)s %(name)s: %(message)s")
-    serve(policy, args.host, args.port, args.api_key, parse_options(args.metadata, "--metadata"), spec, obs_map,
-          max_batch=args.max_batch, max_wait_ms=args.max_wait_ms, max_frame_mb=args.max_frame_mb,
-          hung_after=args.hung_after)
+    serve(policy, args.host, args.port, key, parse_options(args.metadata, "--metadata"), spec, obs_map,
+          allow_no_key=args.allow_no_key, max_batch=args.max_batch, max_wait_ms=args.max_wait_ms,
+          max_frame_mb=args.max_frame_mb, hung_after=args.hung_after, max_connections=args.max_connections,
+          max_queue=args.max_queue, max_key_failures=args.max_key_failures, lockout_s=args.lockout_s)
     return 0
 
 
