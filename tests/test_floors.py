@@ -335,3 +335,21 @@ def test_calvin_recording_checkpoint_refuses_its_episodes_and_floors_pair(tmp_pa
         assert rec[0]["steps"] > 0 and not [d for d in man["deviations"] if "training data" in d]
     c = compare.compare_paths(str(runs["constant"]), str(runs["blind"]))
     assert len(c.shared) == 1
+
+
+def test_floors_give_the_same_episodes_with_one_or_two_workers(toy_data, tmp_path):
+    """Results do not depend on how they were computed: in this process vs two worker processes."""
+    looks = "vla_bench.testing:ImageChunks"
+    cases = [("constant", {"data": str(toy_data)}), ("mean-trajectory", {"data": str(toy_data)}),
+             ("blind", {"inner": looks, "chunk": 3}), ("blind", {"inner": looks, "chunk": 3, "frame": "grey"})]
+    outcomes = []
+    for i, (policy, opts) in enumerate(cases):
+        got = []
+        for workers in (0, 2):
+            run = _run(tmp_path, f"{i}-{workers}", policy, policy_options=opts, episode_range="6:10",
+                       workers=workers)
+            got.append([(r["episode_id"], r["steps"], r["subtasks_completed"], r["metrics"]["final_xy"])
+                        for r in sorted(_records(run), key=lambda r: r["index"])])
+        assert got[0] == got[1] and len(got[0]) == 4 and all(r[1] > 0 for r in got[0])
+        outcomes.append(got[0])
+    assert outcomes[2] != outcomes[3]  # the first frame and grey are different inputs: the test can fail
