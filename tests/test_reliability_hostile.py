@@ -423,3 +423,15 @@ def test_an_empty_or_unrecognised_folder_says_what_a_checkpoint_holds(tmp_path, 
     assert f"{tmp_path} is not a checkpoint: expected udvla.json + model.safetensors" in msg
     assert "config.json + model.safetensors" in msg
     assert ("holds nothing" in msg) if not content else ("README.txt, pytorch_model.bin" in msg)
+
+
+def test_temp_files_a_killed_writer_left_are_removed_on_resume(tmp_path):
+    argv = EVAL + ["--results-dir", str(tmp_path), "--run-name", "r", "--episodes", "2"]
+    assert main(argv) == 0
+    run = tmp_path / "r"
+    for name in (".manifest.json.x1y2z3.tmp", "manifest.json.tmp", ".episodes.jsonl.a.tmp"):
+        (run / name).write_text("half")
+    (run / "mine.tmp").write_text("not ours")  # not a name vla-bench writes: kept
+    argv[-1] = "3"
+    assert main(argv) == 0
+    assert sorted(p.name for p in run.iterdir() if "tmp" in p.name) == ["mine.tmp"]

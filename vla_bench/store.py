@@ -238,6 +238,7 @@ class RunStore:
         store = cls(root, manifest)
         store._lock()
         try:
+            store._remove_stale_temp_files()
             store._resume_manifest()
             store._write_manifest()
             store._quarantine()
@@ -325,6 +326,16 @@ class RunStore:
             fcntl.flock(self._lockf, fcntl.LOCK_EX | fcntl.LOCK_NB)
         except BlockingIOError:
             raise VlaBenchError(f"another vla-bench process is writing to {self.root}; wait for it or stop it")
+
+    def _remove_stale_temp_files(self) -> None:
+        """Temporary files a killed writer left (``fileio.atomic_write``'s, and older versions' ``X.tmp``): safe
+        to remove while this process holds the lock, as no other writer can be using them."""
+        for p in [*self.root.glob(".*.tmp"), self.root / f"{MANIFEST}.tmp", self.root / f"{EPISODES}.tmp"]:
+            try:
+                if p.is_file():
+                    p.unlink()
+            except OSError:
+                pass
 
     def _unlock(self) -> None:
         fcntl.flock(self._lockf, fcntl.LOCK_UN)
