@@ -364,3 +364,22 @@ class ImageChunks(SessionPolicy):
                 f.write(f"{session.episode.episode_id} {obs.step} {digest.hexdigest()}\n")
         lo, hi = np.asarray(spec.low, float), np.asarray(spec.high, float)
         return np.repeat(np.clip(a, lo, hi)[None], self.chunk, axis=0)
+
+
+class ReadEveryFrame:
+    """An episode observer that reads every camera image at every step, as a video writer or a recorder does
+    (``EvalConfig.observers``): with it, a run renders every frame; without it, only the frames a policy reads."""
+
+    def start(self, spec, obs) -> None:
+        self._read(obs)
+
+    def step(self, obs, res) -> None:
+        self._read(obs)
+
+    def end(self, result) -> None:
+        pass
+
+    @staticmethod
+    def _read(obs) -> None:
+        for name in obs.images:
+            obs.images[name]
