@@ -239,11 +239,11 @@ class TrainedToy(BasePolicy):
     privileged = True
     cameras = ()
 
-    def __init__(self, data: str):
-        self.data = data
+    def __init__(self, data: str, gain: float = 1.0):
+        self.data, self.gain = data, gain
 
     @classmethod
-    def training_episodes(cls, data: str, **_):
+    def training_episodes(cls, data: str):  # takes only the options it needs
         return dataset_source(data)
 
     def act(self, obs):
@@ -253,7 +253,7 @@ class TrainedToy(BasePolicy):
 
 def test_training_episodes_are_refused_or_a_deviation(toy_data, tmp_path, capsys):
     registry.register_policy("trained-toy", TrainedToy)
-    opts = {"data": str(toy_data)}
+    opts = {"data": str(toy_data), "gain": 1.0}  # the hook is given only the options it takes
     with pytest.raises(VlaBenchError, match=r"2 of the 3 selected episodes are in the policy's training data.*"
                                             r"ep004, ep005.*--allow-train-episodes"):
         _run(tmp_path, "r", "trained-toy", policy_options=opts, episode_range="4:7")

@@ -260,10 +260,23 @@ def training_episodes(policy: str, options: dict[str, Any]) -> dict[str, Any] | 
     optional ``training_episodes(**options)`` (a classmethod or staticmethod) returning ``None`` or a dict with
     ``suite``, ``split``, ``episode_ids`` and optionally ``protocol_fingerprint`` and ``dataset`` (what
     ``vla-bench record`` writes into a dataset's meta/info.json and a trained checkpoint keeps)."""
+    import inspect
+
     hook = getattr(registry.resolve("policy", policy), "training_episodes", None)
     if not callable(hook):
         return None
-    info = hook(**options)
+    try:
+        params = inspect.signature(hook).parameters.values()
+        if not any(q.kind is q.VAR_KEYWORD for q in params):  # pass the options it names
+            options = {k: v for k, v in options.items() if k in {q.name for q in params}}
+    except (TypeError, ValueError):
+        pass
+    try:
+        info = hook(**options)
+    except VlaBenchError:
+        raise
+    except Exception as exc:
+        raise VlaBenchError(f"policy {policy!r}: training_episodes() failed: {type(exc).__name__}: {exc}") from None
     if info is None:
         return None
     if not isinstance(info, dict) or not isinstance(info.get("episode_ids"), (list, tuple)):
