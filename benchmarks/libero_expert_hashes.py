@@ -6,7 +6,9 @@ count and success, on episodes that between them use every skill in ``suites/lib
 
 Physics only (no cameras, privileged state). Run it before and after a change to the expert that should not
 change behaviour (a refactor): every hash must match. ``phases_sha256`` also covers the ``policy.phase``
-strings (``benchmarks/libero_expert.py --trace``) step by step. ``--only split:task:init`` runs a subset.
+strings (``benchmarks/libero_expert.py --trace``) step by step; ``phases_seen`` lists the skill:phase pairs
+visited, and the run ends with the phases of ``motions.py`` no episode visited. ``--only split:task:init``
+runs a subset.
 """
 from __future__ import annotations
 
@@ -34,13 +36,15 @@ def rollout(env, policy, spec) -> dict:
     obs = env.reset(spec)
     policy.reset(spec, env.action_spec)
     actions, phases = hashlib.sha256(), hashlib.sha256()
-    skills, steps, res, seen = None, 0, None, set()
+    skills, steps, res, seen, visited = None, 0, None, set(), set()
     for _ in range(spec.max_steps):
         a = env.action_spec.validate(policy.act(obs))[0]
         skills = skills or [type(s).__name__ for s in (policy.skills or [])]
         actions.update(np.ascontiguousarray(a, dtype=np.float64).tobytes())
         phases.update(policy.phase.encode() + b"\n")
-        seen.update(part.rstrip("0123456789") for part in policy.phase.split(":")[:-1])
+        names = [part.rstrip("0123456789") for part in policy.phase.split(":")]
+        seen.update(names[:-1])
+        visited.add(":".join(names))
         res = env.step(a)
         steps += 1
         obs = res.obs
@@ -48,7 +52,7 @@ def rollout(env, policy, spec) -> dict:
             break
     return {"actions_sha256": actions.hexdigest(), "phases_sha256": phases.hexdigest(), "steps": steps,
             "success": bool(res.success), "skills": skills,
-            "skills_seen": sorted(seen)}
+            "skills_seen": sorted(seen), "phases_seen": sorted(visited)}
 
 
 def main() -> int:
@@ -76,6 +80,13 @@ def main() -> int:
                   f"{rec['actions_sha256'][:16]} ({time.time() - t0:.0f} s)", file=sys.stderr, flush=True)
     finally:
         env.close()
+    from vla_bench.suites.libero import motions as M
+
+    visited = {ph for rec in out.values() for ph in rec["phases_seen"]}
+    never = [f"{cls.name}:{ph}" for cls in (M.PickPlace, M.PullHandle, M.PushHandle, M.TurnKnob, M.PushDoor,
+                                             M.PullDoor, M.PushObject, M.Nudge, M.Drag, M.LayIn)
+             for ph in cls.Phase if ph not in ("start", "done") and not any(v.endswith(f"{cls.name}:{ph}") for v in visited)]
+    print(f"phases no episode visited: {never}", file=sys.stderr)
     text = json.dumps(out, indent=1, sort_keys=True)
     print(text)
     if args.out:

@@ -177,7 +177,7 @@ class LiberoExpertPolicy(BasePolicy):
         for i, s in enumerate(self.skills):
             if not s.holds(p) and s.attempts < M.MAX_ATTEMPTS:
                 s.attempts += 1
-                s._set("start")
+                s.restart()
                 self.current = i
                 return still
         return still
