@@ -34,6 +34,10 @@ def bench_harness(suite, spec, render: bool, steps: int, read: int = 1) -> dict:
     t0 = time.perf_counter()
     env.reset(spec)
     reset = time.perf_counter() - t0
+    for a in _actions(5):  # warm-up: lavapipe compiles its shaders on the first frames
+        for img in env.step(a).obs.images.values():
+            pass
+    env.reset(spec)
     t0 = time.perf_counter()
     for i, a in enumerate(_actions(steps)):
         res = env.step(a)
@@ -70,6 +74,9 @@ def bench_bare(spec, render: bool, steps: int) -> dict:
         t0 = time.perf_counter()
         env.reset(seed=spec.seed, options={"episode_id": spec.init_state["episode_id"]})
         reset = time.perf_counter() - t0
+        for a in _actions(5):  # the same warm-up as the harness rows
+            env.step(a[None])
+        env.reset(seed=spec.seed, options={"episode_id": spec.init_state["episode_id"]})
         t0 = time.perf_counter()
         for a in _actions(steps):
             _, _, _, truncated, _ = env.step(a[None])
