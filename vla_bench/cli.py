@@ -1,4 +1,5 @@
-"""`vla-bench`: eval, report, compare, plan, list, assets, serve."""
+"""`vla-bench`: the core's commands eval, record, report, compare, robustness, plan, list and assets, plus the
+commands plugins contribute (``registry.commands``): serve (the remote adapter), train and ablate (UD-VLA)."""
 from __future__ import annotations
 
 import argparse
@@ -230,25 +231,6 @@ def _cmd_assets(args) -> int:
     return 1 if failed else 0
 
 
-def _add_serve(sub) -> None:
-    try:
-        from vla_bench.adapters.remote.server import add_serve_arguments
-    except ImportError:
-        add_serve_arguments = None
-    p = sub.add_parser("serve", help="serve a policy over the openpi-compatible WebSocket protocol")
-    if add_serve_arguments is not None:
-        add_serve_arguments(p)
-    p.set_defaults(serve_available=add_serve_arguments is not None)
-
-
-def _cmd_serve(args) -> int:
-    if not getattr(args, "serve_available", False):
-        raise VlaBenchError("`vla-bench serve` needs the remote extra: pip install -e '.[remote]'")
-    from vla_bench.adapters.remote.server import serve_main
-
-    return serve_main(args) or 0
-
-
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="vla-bench", description=__doc__)
     parser.add_argument("--version", action="version", version=f"vla-bench {__version__}")
@@ -289,23 +271,19 @@ def build_parser() -> argparse.ArgumentParser:
                         "fetch NAME: download; manifest NAME: rewrite NAME's manifest from the files here "
                         "(maintainers, after an intended change of the pinned files)")
     p.add_argument("name", nargs="?")
-    _add_serve(sub)
     from vla_bench.plan import add_parser as add_plan_parser
 
     add_plan_parser(sub)
     from vla_bench.record import add_record_parser
 
     add_record_parser(sub)
-    p = sub.add_parser("train", help="train a policy from a recorded dataset (resumes from OUT)")
-    p.add_argument("model", choices=["udvla"])
-    p.add_argument("--data", required=True, help="a LeRobot v3.0 dataset (vla-bench record)")
-    p.add_argument("--out", required=True, help="checkpoint folder (--policy-arg checkpoint=OUT)")
-    p.add_argument("--config", help="YAML file of TrainConfig fields")
-    p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="override a config field")
-    p.add_argument("--no-progress", action="store_true")
-    from vla_bench.adapters.udvla.ablate import add_parser as add_ablate_parser
+    # Commands that live with a model (train, ablate) or a transport (serve): plugins (registry.commands).
+    from vla_bench import registry
 
-    add_ablate_parser(sub)
+    for name, cmd in registry.commands(reserved=tuple(COMMANDS)).items():
+        p = sub.add_parser(name, help=cmd.help)
+        cmd.add_arguments(p)
+        p.set_defaults(plugin=cmd)
     return parser
 
 
@@ -335,11 +313,10 @@ def _cmd_robustness(args) -> int:
     return 0
 
 
+# The core's own commands; plugin commands (serve, train, ablate, third parties') run through args.plugin.
 COMMANDS = {"eval": _cmd_eval, "report": _cmd_report, "list": _cmd_list, "assets": _cmd_assets,
-            "serve": _cmd_serve, "compare": _cmd_compare, "robustness": _cmd_robustness, "record": lambda a: _record(a), "train": lambda a: _train(a),
-            "ablate": lambda a: _ablate(a)}
-
-COMMANDS["plan"] = lambda a: _plan(a)
+            "compare": _cmd_compare, "robustness": _cmd_robustness, "record": lambda a: _record(a),
+            "plan": lambda a: _plan(a)}
 
 
 def _plan(args) -> int:
@@ -354,18 +331,6 @@ def _record(args) -> int:
     return cmd_record(args)
 
 
-def _train(args) -> int:
-    from vla_bench.adapters.udvla.train_udvla import cmd_train
-
-    return cmd_train(args)
-
-
-def _ablate(args) -> int:
-    from vla_bench.adapters.udvla.ablate import cmd_ablate
-
-    return cmd_ablate(args)
-
-
 def _sigterm_as_interrupt(signum, frame) -> None:
     raise KeyboardInterrupt  # a scheduler's SIGTERM ends a run like Ctrl-C: record kept, resume hint
 
@@ -378,7 +343,8 @@ def main(argv: list[str] | None = None) -> int:
     if threading.current_thread() is threading.main_thread():
         signal.signal(signal.SIGTERM, _sigterm_as_interrupt)
     try:
-        return COMMANDS[args.command](args)
+        plugin = getattr(args, "plugin", None)
+        return plugin.run(args) if plugin is not None else COMMANDS[args.command](args)
     except VlaBenchError as exc:
         print(f"vla-bench: error: {exc}", file=sys.stderr)
         return 2

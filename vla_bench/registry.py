@@ -1,13 +1,16 @@
-"""Find suites and policies by name.
+"""Find suites, policies and CLI commands by name.
 
 Built-in names map to import paths and are imported only when used (so listing names never imports a
-simulator). Third parties add their own through the entry-point groups ``vla_bench.suites`` and
-``vla_bench.policies`` (value ``"package.module:factory"``), or pass ``"module:attr"`` directly as a name.
+simulator). Third parties add their own through the entry-point groups ``vla_bench.suites``,
+``vla_bench.policies`` and ``vla_bench.commands`` (value ``"package.module:attr"``), or pass
+``"module:attr"`` directly as a suite or policy name. This module's built-in tables are the only place the
+core names an adapter.
 """
 from __future__ import annotations
 
 import importlib
 import inspect
+from dataclasses import dataclass
 from importlib import metadata
 from typing import Any, Callable
 
@@ -15,6 +18,7 @@ from vla_bench.types import VlaBenchError
 
 SUITE_GROUP = "vla_bench.suites"
 POLICY_GROUP = "vla_bench.policies"
+COMMAND_GROUP = "vla_bench.commands"
 
 _BUILTIN_SUITES: dict[str, str] = {
     "calvin": "vla_bench.suites.calvin:CalvinSuite",
@@ -34,8 +38,27 @@ _BUILTIN_POLICIES: dict[str, str] = {
     "udvla": "vla_bench.adapters.udvla.policy:UDVLAPolicy",
     "remote": "vla_bench.adapters.remote.client:RemotePolicy",
 }
+# `vla-bench NAME ...` subcommands that live with the model they serve or train (a ``Command`` each)
+_BUILTIN_COMMANDS: dict[str, str] = {
+    "serve": "vla_bench.adapters.remote.commands:SERVE",
+    "train": "vla_bench.adapters.udvla.commands:TRAIN",
+    "ablate": "vla_bench.adapters.udvla.commands:ABLATE",
+}
 _extra_suites: dict[str, Callable[..., Any] | str] = {}
 _extra_policies: dict[str, Callable[..., Any] | str] = {}
+
+
+@dataclass(frozen=True)
+class Command:
+    """A ``vla-bench`` subcommand contributed by a plugin (entry-point group ``vla_bench.commands``).
+
+    ``add_arguments(parser)`` fills its argparse parser and must import nothing heavy (it runs for every
+    ``vla-bench`` call); ``run(args)`` does the work and returns the exit code (raise ``VlaBenchError`` for a
+    user's mistake)."""
+
+    help: str
+    add_arguments: Callable[[Any], Any]
+    run: Callable[[Any], int]
 
 
 def register_suite(name: str, factory: Callable[..., Any] | str) -> None:
@@ -54,13 +77,37 @@ def _entry_points(group: str) -> dict[str, str]:
 
 
 def _table(kind: str) -> dict[str, Callable[..., Any] | str]:
+    if kind == "command":
+        table: dict[str, Callable[..., Any] | str] = dict(_entry_points(COMMAND_GROUP))
+        table.update(_BUILTIN_COMMANDS)
+        return table
     builtin = _BUILTIN_SUITES if kind == "suite" else _BUILTIN_POLICIES
     extra = _extra_suites if kind == "suite" else _extra_policies
     group = SUITE_GROUP if kind == "suite" else POLICY_GROUP
-    table: dict[str, Callable[..., Any] | str] = dict(_entry_points(group))
+    table = dict(_entry_points(group))
     table.update(builtin)
     table.update(extra)
     return table
+
+
+def commands(reserved: tuple[str, ...] = ()) -> dict[str, Command]:
+    """The plugin commands, built-in ones first. A plugin that cannot be loaded, is not a ``Command`` or takes
+    a name in ``reserved`` (the core's own commands) is skipped with a warning: it must not break the CLI."""
+    import sys
+
+    out: dict[str, Command] = {}
+    for name, target in _table("command").items():
+        try:
+            cmd = _load(target, "command", name)
+        except VlaBenchError as exc:
+            print(f"vla-bench: warning: command plugin {name!r} skipped: {exc}", file=sys.stderr)
+            continue
+        if not isinstance(cmd, Command) or name in reserved:
+            why = "is a core command" if name in reserved else f"{target!r} is not a vla_bench.registry.Command"
+            print(f"vla-bench: warning: command plugin {name!r} skipped: {why}", file=sys.stderr)
+            continue
+        out[name] = cmd
+    return out
 
 
 def suite_names() -> list[str]:

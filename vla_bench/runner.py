@@ -219,13 +219,11 @@ def prepare(cfg: EvalConfig):
     registry.check_options("policy", cfg.policy, cfg.policy_options)
     secrets = registry.secret_options("policy", cfg.policy)
     label, auto_warning = cfg.label, None
-    if cfg.policy == "udvla" and not cfg.policy_options.get("checkpoint"):
-        auto_warning = (f"{cfg.label or RANDOM_TINY_LABEL}: UD-VLA without a checkpoint, i.e. a tiny randomly "
-                        "initialised model (a harness test); not the paper's UD-VLA")
-        print(f"vla-bench: warning: --policy udvla without --policy-arg checkpoint=DIR builds a tiny random model; "
-              f"its rows are labelled {cfg.label or RANDOM_TINY_LABEL!r} and are not the paper's UD-VLA",
-              file=sys.stderr)
-        label = cfg.label or RANDOM_TINY_LABEL
+    auto = auto_label(cfg.policy, cfg.policy_options)
+    if auto is not None:  # e.g. udvla without a checkpoint: a tiny random model, never taken for the paper's
+        label = cfg.label or auto[0]
+        auto_warning = f"{label}: {auto[1]}"
+        print(f"vla-bench: warning: {auto[1]}; its rows are labelled {label!r}", file=sys.stderr)
     manifest = build_manifest(suite, cfg.suite, split, protocol, cfg.policy, cfg.policy_options, episodes,
                               selection={"episodes": cfg.episodes, "episodes_per_task": cfg.episodes_per_task,
                                          # names, not ids: sessions given either are the same selection
@@ -253,6 +251,14 @@ def _range_text(value: Any, flag: str = "--episode-range") -> tuple[int, str]:
 # --------------------------------------------------------------------------------- training data vs evaluation
 
 TRAIN_OVERLAP = "in the training data: "  # the deviation an allowed overlap adds to the manifest starts so
+
+
+def auto_label(policy: str, options: dict[str, Any]) -> tuple[str, str] | None:
+    """(label, why) when these options make the policy something a reader must not mistake for the model it
+    is named after, as its factory declares it: an optional ``auto_label(options)`` classmethod. The run's
+    rows get that label (unless ``--label`` names one) and the reason is printed under every table."""
+    hook = getattr(registry.resolve("policy", policy), "auto_label", None)
+    return hook(dict(options)) if callable(hook) else None
 
 
 def training_episodes(policy: str, options: dict[str, Any]) -> dict[str, Any] | None:
@@ -330,7 +336,6 @@ def _record_training_overlap(store, cfg: EvalConfig, suite, split: str, episodes
         store._write_manifest()
 
 
-RANDOM_TINY_LABEL = "udvla-random-tiny"
 _SELECTION_KEYS = ("episodes", "episodes_per_task", "tasks", "episode_range", "episode_range_per_task",
                    "episode_ids")
 

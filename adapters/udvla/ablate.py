@@ -786,9 +786,8 @@ def report_markdown(rep: dict[str, Any]) -> str:
 # ---------------------------------------------------------------------------------------------- CLI
 
 
-def add_parser(sub) -> None:
-    p = sub.add_parser("ablate", help="the UD-VLA paper's ablations at small scale: train variants from one "
-                                      "dataset, evaluate each on the same episodes, one table per ablation")
+def add_arguments(p) -> None:
+    """The ``vla-bench ablate`` options (the command is registered in ``commands.py``)."""
     p.add_argument("--config", help="YAML file of AblateConfig fields (dataset, train_config, train, seeds, "
                                     "ablations, eval, out)")
     p.add_argument("--preset", choices=sorted(PRESETS), help="start from a built-in config (small: the run of "

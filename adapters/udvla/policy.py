@@ -41,6 +41,9 @@ def _dtype(name) -> torch.dtype:
     return DTYPES[str(name).lower()]
 
 
+RANDOM_TINY_LABEL = "udvla-random-tiny"
+
+
 class UDVLAPolicy(BasePolicy):
     name = "udvla"
 
@@ -351,6 +354,15 @@ class UDVLAPolicy(BasePolicy):
         self.last_window = self.last_windows[-1]
         self.last_info = infos[-1] if len(infos) == 1 else {**infos[-1], "batch": len(infos), "per_sample": infos}
         return out
+
+    @classmethod
+    def auto_label(cls, options: dict[str, Any]) -> tuple[str, str] | None:
+        """Without a checkpoint this is a tiny randomly initialised model (a harness test): its rows are labelled
+        so that nobody takes them for the paper's UD-VLA (``vla_bench.runner.auto_label``)."""
+        if options.get("checkpoint"):
+            return None
+        return (RANDOM_TINY_LABEL, "--policy udvla without --policy-arg checkpoint=DIR builds a tiny random model "
+                                   "(a harness test); not the paper's UD-VLA")
 
     @classmethod
     def training_episodes(cls, checkpoint: str | None = None, **_: Any) -> dict[str, Any] | None:
