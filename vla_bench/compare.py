@@ -26,7 +26,7 @@ from typing import Any
 import numpy as np
 
 from vla_bench.metrics import wilson
-from vla_bench.report import Run, _clean, layout_of, load_runs, output_folder, run_info
+from vla_bench.report import Run, json_safe, layout_of, load_runs, output_folder, run_info
 from vla_bench.types import EpisodeResult, VlaBenchError
 
 COMPARE_SCHEMA_VERSION = 1
@@ -141,7 +141,7 @@ class Comparison:
         ra, rb = run_info(self.a), run_info(self.b)
         errs = {"a": sum(x.error is not None for x, _ in self.shared),
                 "b": sum(y.error is not None for _, y in self.shared)}
-        return _clean({
+        return json_safe({
             "schema_version": COMPARE_SCHEMA_VERSION, "kind": "compare",
             "a": {**ra, "name_in_report": self.names[0]}, "b": {**rb, "name_in_report": self.names[1]},
             "suite": self.a.suite, "split": self.a.manifest.get("split"),
@@ -349,17 +349,17 @@ def to_html(c: Comparison) -> str:
     import pandas as pd
 
     from vla_bench.html_report import notes_html, page
-    from vla_bench.report import Table
+    from vla_bench.report import ReportTable
 
     la, lb = c.names
-    summary = Table("compare", pd.DataFrame(summary_rows(c)), title="Summary")
-    per = Table("compare_per_task", pd.DataFrame(task_rows(c)), title="Per task")
+    summary = ReportTable("compare", pd.DataFrame(summary_rows(c)), title="Summary")
+    per = ReportTable("compare_per_task", pd.DataFrame(task_rows(c)), title="Per task")
     from vla_bench.html_report import table_html
 
     body = (f"<h2>{_esc(lb)} vs {_esc(la)}</h2>{table_html(summary)}{notes_html(notes(c))}"
             f"<h3>Per task</h3>{_plot(c)}{table_html(per)}")
     if c.outcomes:
-        moved = Table("compare_outcomes", pd.DataFrame(outcome_rows(c)), title="Where outcomes moved")
+        moved = ReportTable("compare_outcomes", pd.DataFrame(outcome_rows(c)), title="Where outcomes moved")
         body += ("<h3>Where outcomes moved</h3><p>Rows: A's outcome of an episode; columns: B's outcome of the same "
                  f"episode.</p>{table_html(moved)}")
     return page(f"vla-bench compare: {lb} vs {la}", body, data_json=to_json(c))
@@ -466,7 +466,7 @@ class Robustness:
     reference_source: str | None = None
 
     def to_dict(self) -> dict[str, Any]:
-        return _clean({"schema_version": ROBUSTNESS_SCHEMA_VERSION, "kind": "robustness",
+        return json_safe({"schema_version": ROBUSTNESS_SCHEMA_VERSION, "kind": "robustness",
                        "suite": self.base.suite, "policy": self.base.label,
                        "base": {**run_info(self.base), **self.base_stats},
                        "perturbed": self.rows, "reference": self.reference,

@@ -175,6 +175,11 @@ def make_observer(path: str, kwargs: dict[str, Any]) -> EpisodeObserver:
 INFRA_ERRORS = ("service", "node_lost")  # the machine failed, not the policy: two more tries
 
 
+def is_lost(result: EpisodeResult) -> bool:
+    """An episode lost to the infrastructure (not the policy's fault): reports and stopping rules leave it out."""
+    return result.error is not None and result.metrics.get("error_kind") in INFRA_ERRORS
+
+
 def retryable(result: EpisodeResult, max_attempts: int) -> bool:
     kind = result.metrics.get("error_kind")
     if result.error is None or kind == "action":

@@ -24,7 +24,7 @@ from pathlib import Path
 from typing import Any
 
 from vla_bench import __version__, registry
-from vla_bench.report import Run, Table, _merge, layout_of, run_info, suite_tables, to_json
+from vla_bench.report import Run, ReportTable, merge_cells, layout_of, run_info, suite_tables, to_json
 from vla_bench.suite import ReportLayout
 from vla_bench.suite import Table as TableLayout
 from vla_bench.types import EpisodeResult
@@ -131,7 +131,7 @@ def _align(value: Any) -> str:
     return "" if not s or s[0].isdigit() or s[0] in "–-.+" else ' class="txt"'
 
 
-def table_html(t: Table) -> str:
+def table_html(t: ReportTable) -> str:
     head = "".join(f"<th>{esc(c)}</th>" for c in t.frame.columns)
     rows = []
     for i, rec in enumerate(t.frame.to_dict(orient="records")):
@@ -240,7 +240,7 @@ def _grouped_bars(ax, groups: list[str], series: list[tuple[str, list[dict | Non
         ax.legend(fontsize=7, loc="upper left", bbox_to_anchor=(1.01, 1), frameon=False)
 
 
-def plot_rates(spec: TableLayout, table: Table, layout: ReportLayout, stats: HtmlStats) -> str:
+def plot_rates(spec: TableLayout, table: ReportTable, layout: ReportLayout, stats: HtmlStats) -> str:
     """One grouped bar chart of a summary table's rate columns: ours with Wilson whiskers beside the
     published rows named by ``layout.plot_reference``."""
     cols = [c for c in spec.columns if _is_rate(c.metric) and c.title in table.frame.columns]
@@ -272,14 +272,14 @@ def _exact_lengths(results: list[EpisodeResult], chain_length: int) -> list[dict
     return out
 
 
-def plot_chain_length(layout: ReportLayout, runs: list[Run], tables: list[Table], stats: HtmlStats) -> str:
+def plot_chain_length(layout: ReportLayout, runs: list[Run], tables: list[ReportTable], stats: HtmlStats) -> str:
     """How many subtasks in a row each episode completed (0..L): ours with Wilson whiskers, and the
     published rows' distribution where the summary table maps every ``chain:i`` column to the paper."""
     L = layout.chain_length
     if L <= 1:
         return ""
     series = []
-    for (label, split), results in _merge(runs).items():
+    for (label, split), results in merge_cells(runs).items():
         if results:
             avg = sum(min(int(e.subtasks_completed), L) for e in results) / len(results)
             name = f"{label} {layout.split_titles.get(split, split)} (avg {avg:.2f}, n={len(results)})"
@@ -309,7 +309,7 @@ def plot_chain_length(layout: ReportLayout, runs: list[Run], tables: list[Table]
                             "whiskers; published: derived from the paper's k-in-a-row rates).", stats)
 
 
-def plot_breakdown(spec: TableLayout, table: Table, layout: ReportLayout, stats: HtmlStats) -> str:
+def plot_breakdown(spec: TableLayout, table: ReportTable, layout: ReportLayout, stats: HtmlStats) -> str:
     """One horizontal bar per task (per_task) or subtask (per_subtask), one colour per method and split."""
     head = "Subtask" if spec.kind == "per_subtask" else "Task"
     by_series: dict[str, dict[str, dict]] = defaultdict(dict)
@@ -337,7 +337,7 @@ def plot_breakdown(spec: TableLayout, table: Table, layout: ReportLayout, stats:
     return figure_html(fig, f"{spec.title} (Wilson 95% whiskers; {what}).", stats)
 
 
-def suite_plots(layout: ReportLayout, runs: list[Run], tables: list[Table], stats: HtmlStats) -> str:
+def suite_plots(layout: ReportLayout, runs: list[Run], tables: list[ReportTable], stats: HtmlStats) -> str:
     parts = []
     for spec, table in zip(layout.tables, tables):
         if "rates" in layout.plots and spec.kind == "summary":

@@ -96,12 +96,9 @@ def breakdown_rows(results: list, layout, group: str | None) -> list[tuple[str, 
     return out
 
 
-def outcome_table(spec, layout, cells) -> Any:
-    """The report's failure breakdown: per (method, split) and group, episodes per outcome category."""
-    import pandas as pd
-
-    from vla_bench.report import Table
-
+def outcome_rows(spec, layout, cells) -> tuple[list[dict], list[dict], list[str]]:
+    """The report's failure breakdown: per (method, split) and group, episodes per outcome category, as
+    (formatted rows, the same rows as numbers, notes); ``report`` makes the table of them."""
     cats = categories(layout)
     names = titles(layout)
     seen = Counter(outcome_of(r) for rs in cells.values() for r in rs)
@@ -128,7 +125,7 @@ def outcome_table(spec, layout, cells) -> Any:
     notes = [f"{names[c]}: {o.description}" for c, o in ((o.key, o) for o in layout.outcomes) if o.description]
     notes.append("Cells: episodes (share of the row's N). Arm stalled: failed episodes whose end effector moved "
                  "less than 5 mm (gripper unchanged) over their last steps; the rest were still moving.")
-    return Table(spec.name, pd.DataFrame(rows), notes + list(spec.notes), spec.title, data)
+    return rows, data, notes + list(spec.notes)
 
 
 def transitions(pairs: Iterable[tuple[Any, Any]], layout) -> dict[str, Any]:
@@ -209,5 +206,5 @@ OUTCOME_CSS = (".outcomes .orow{display:flex;align-items:center;gap:8px;margin:2
                ".outcomes .olinks{list-style:none;padding-left:0;font-size:12px}")
 
 
-__all__ = ["outcomes_html", "OUTCOME_CSS", "Outcome", "MotionWatch", "outcome_of", "categories", "titles", "outcome_table", "transitions",
+__all__ = ["outcomes_html", "OUTCOME_CSS", "Outcome", "MotionWatch", "outcome_of", "categories", "titles", "outcome_rows", "transitions",
            "breakdown_rows", "OUTCOME", "MOTION", "SUCCESS", "ERROR", "UNKNOWN", "STALLED", "MOVING"]

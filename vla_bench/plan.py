@@ -173,9 +173,9 @@ def plan_paired(diff: float, discordance: float | None = None, p_a: float | None
 # ------------------------------------------------------------------------------------------ pilots
 
 def _counted(run) -> list:
-    from vla_bench.report import _lost
+    from vla_bench.episode import is_lost
 
-    return [e for e in run.results if not _lost(e)]
+    return [e for e in run.results if not is_lost(e)]
 
 
 def pilot_rate(path) -> tuple[float, dict[str, Any]]:
@@ -241,9 +241,9 @@ def to_text(plan) -> str:
 
 
 def to_json(plan) -> str:
-    from vla_bench.report import _clean
+    from vla_bench.report import json_safe
 
-    return json.dumps(_clean(asdict(plan)), indent=2, allow_nan=False)
+    return json.dumps(json_safe(asdict(plan)), indent=2, allow_nan=False)
 
 
 def cmd_plan(args) -> int:

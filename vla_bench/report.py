@@ -18,7 +18,8 @@ import pandas as pd
 
 from vla_bench import registry, stopping
 from vla_bench.metrics import Rate, chain_metrics, flag_rate, per_task, success_rate
-from vla_bench.episode import INFRA_ERRORS
+from vla_bench.episode import is_lost
+from vla_bench.outcome import outcome_rows
 from vla_bench.fileio import output_folder, write_outputs
 from vla_bench.store import load_run
 from vla_bench.suite import Column, ReportLayout, default_layout
@@ -51,7 +52,7 @@ class Run:
 
 
 @dataclass
-class Table:
+class ReportTable:
     """A built table: ``frame`` holds the formatted cells; ``data`` the same rows as numbers
     (``{value, lo, hi, n, k}`` per cell) for JSON."""
 
@@ -77,7 +78,7 @@ def layout_of(run: Run) -> ReportLayout:
     return layout if isinstance(layout, ReportLayout) else default_layout(run.suite)
 
 
-def _merge(runs: list[Run]) -> dict[tuple[str, str], list[EpisodeResult]]:
+def merge_cells(runs: list[Run]) -> dict[tuple[str, str], list[EpisodeResult]]:
     """Group runs by (label, split); runs sharing a cell (cluster shards) must share the protocol fingerprint."""
     cells: dict[tuple[str, str], list[Run]] = defaultdict(list)
     for r in runs:
@@ -97,12 +98,8 @@ def _merge(runs: list[Run]) -> dict[tuple[str, str], list[EpisodeResult]]:
             for e in r.results:
                 merged[e.episode_id] = e
         # an episode lost to infrastructure (policy service or Ray node gone) says nothing about the policy
-        out[k] = sorted((e for e in merged.values() if not _lost(e)), key=lambda e: e.index)
+        out[k] = sorted((e for e in merged.values() if not is_lost(e)), key=lambda e: e.index)
     return out
-
-
-def _lost(e: EpisodeResult) -> bool:
-    return e.error is not None and e.metrics.get("error_kind") in INFRA_ERRORS
 
 
 def _rate_cell(rate: Rate | None, pct: bool, ci: bool) -> tuple[str, dict | None]:
@@ -164,7 +161,7 @@ def reference_path(name: str) -> Path:
     return path if path.is_absolute() else REFERENCE_DIR / path
 
 
-def _summary(spec: TableLayout, layout: ReportLayout, cells, reference: bool, ci: bool) -> Table:
+def _summary(spec: TableLayout, layout: ReportLayout, cells, reference: bool, ci: bool) -> ReportTable:
     titles = layout.split_titles
     rows: list[dict[str, Any]] = []
     data: list[dict[str, Any]] = []
@@ -205,10 +202,10 @@ def _summary(spec: TableLayout, layout: ReportLayout, cells, reference: bool, ci
     for col in spec.columns:  # a split nobody ran and nobody published has no column
         if col.title in frame and col.split and not col.reference and (frame[col.title] == EMPTY).all():
             frame = frame.drop(columns=col.title)
-    return Table(spec.name, frame, [], spec.title, data)
+    return ReportTable(spec.name, frame, [], spec.title, data)
 
 
-def _breakdown(spec: TableLayout, layout: ReportLayout, cells, ci: bool) -> Table:
+def _breakdown(spec: TableLayout, layout: ReportLayout, cells, ci: bool) -> ReportTable:
     titles = layout.split_titles
     rows, data = [], []
     for (label, split), results in cells.items():
@@ -227,7 +224,7 @@ def _breakdown(spec: TableLayout, layout: ReportLayout, cells, ci: bool) -> Tabl
             else:
                 rows.append({**base, "Success": text, "N": rate.n})
             data.append({**base, "split": split, "Success": num})
-    return Table(spec.name, pd.DataFrame(rows), [], spec.title, data)
+    return ReportTable(spec.name, pd.DataFrame(rows), [], spec.title, data)
 
 
 DEVIATION_NOTE = ": deviations from the official protocol: "
@@ -244,7 +241,7 @@ def _run_notes(runs: list[Run]) -> list[str]:
         floor = (r.manifest.get("policy_built") or {}).get("floor")
         if floor:  # a policy class's ``floor``: a baseline that shows what a score needs no learning (or eyes) for
             notes.append(f"{r.label} ({r.path.name}) is a floor: {floor}")
-        lost = sum(_lost(e) for e in r.results)
+        lost = sum(is_lost(e) for e in r.results)
         errors = sum(e.error is not None for e in r.results) - lost
         if errors:
             notes.append(f"{r.label} ({r.path.name}): {errors} episode(s) ended in an error and count as failures")
@@ -270,9 +267,9 @@ def _ci_note(spec: TableLayout) -> str:
     return ("Cells: " + "; ".join(parts) + ".") if parts else ""
 
 
-def suite_tables(layout: ReportLayout, runs: list[Run], reference: bool = False, ci: bool = True) -> list[Table]:
+def suite_tables(layout: ReportLayout, runs: list[Run], reference: bool = False, ci: bool = True) -> list[ReportTable]:
     """The tables of one suite's runs, in the suite's layout."""
-    cells = _merge(runs)
+    cells = merge_cells(runs)
     out = []
     run_notes = _run_notes(runs)
     for spec in layout.tables:
@@ -280,9 +277,8 @@ def suite_tables(layout: ReportLayout, runs: list[Run], reference: bool = False,
             table = _summary(spec, layout, cells, reference, ci)
             table.notes = run_notes + ([_ci_note(spec)] if ci else []) + list(spec.notes)
         elif spec.kind == "outcomes":
-            from vla_bench.outcome import outcome_table
-
-            table = outcome_table(spec, layout, cells)
+            rows, data, notes = outcome_rows(spec, layout, cells)
+            table = ReportTable(spec.name, pd.DataFrame(rows), notes, spec.title, data)
             table.notes = [n for n in run_notes if DEVIATION_NOTE in n] + list(table.notes)
         else:
             table = _breakdown(spec, layout, cells, ci)
@@ -291,13 +287,13 @@ def suite_tables(layout: ReportLayout, runs: list[Run], reference: bool = False,
     return out
 
 
-def build_tables(runs: list[Run], reference: bool = False, ci: bool = True) -> list[Table]:
+def build_tables(runs: list[Run], reference: bool = False, ci: bool = True) -> list[ReportTable]:
     if not runs:
         raise VlaBenchError("no run directories given")
     by_suite: dict[str, list[Run]] = defaultdict(list)
     for r in runs:
         by_suite[r.suite].append(r)
-    tables: list[Table] = []
+    tables: list[ReportTable] = []
     for rs in by_suite.values():
         tables += suite_tables(layout_of(rs[0]), rs, reference, ci)
     return tables
@@ -317,7 +313,7 @@ _MD_ENTITY = re.compile(r"&(?=#?\w+;)")
 _MD_TAG = re.compile(r"<(?=[A-Za-z/!?])")
 
 
-def to_markdown(tables: list[Table]) -> str:
+def to_markdown(tables: list[ReportTable]) -> str:
     parts = []
     for t in tables:
         if t.frame.empty:
@@ -334,12 +330,12 @@ RESERVED_KEYS = ("schema_version", "harness_version", "runs", "tables")
 CELL_KEYS = ("text", "value", "lo", "hi", "n", "successes", "interval", "published")
 
 
-def _clean(obj: Any) -> Any:
+def json_safe(obj: Any) -> Any:
     """JSON-safe: NaN/inf become null (json.dumps would write the invalid token NaN), numpy scalars plain."""
     if isinstance(obj, dict):
-        return {str(k): _clean(v) for k, v in obj.items()}
+        return {str(k): json_safe(v) for k, v in obj.items()}
     if isinstance(obj, (list, tuple)):
-        return [_clean(v) for v in obj]
+        return [json_safe(v) for v in obj]
     if hasattr(obj, "item") and not isinstance(obj, (str, bytes)):
         obj = obj.item()
     if isinstance(obj, float) and (obj != obj or obj in (float("inf"), float("-inf"))):
@@ -363,7 +359,7 @@ def _json_cell(num: dict | None, text: Any, published: bool) -> dict[str, Any]:
     return cell
 
 
-def _json_table(t: Table, meta: dict[str, Any]) -> dict[str, Any]:
+def _json_table(t: ReportTable, meta: dict[str, Any]) -> dict[str, Any]:
     rows = t.frame.to_dict(orient="records")
     data = []
     for row, drow in zip(rows, t.data):
@@ -412,7 +408,7 @@ def _table_meta(runs: list[Run]) -> dict[str, dict[str, Any]]:
     return meta
 
 
-def to_json(tables: list[Table], runs: list[Run] | None = None) -> str:
+def to_json(tables: list[ReportTable], runs: list[Run] | None = None) -> str:
     """The report as data, schema ``SCHEMA_VERSION`` (docs/report-json.md): ``runs`` (fingerprints,
     deviations, error counts), ``tables`` (names in order) and one object per table with ``rows`` (the
     formatted cells) and ``data`` (every metric cell as numbers with its text beside it)."""
@@ -425,10 +421,10 @@ def to_json(tables: list[Table], runs: list[Run] | None = None) -> str:
         if t.name in RESERVED_KEYS:
             raise VlaBenchError(f"report table name {t.name!r} is reserved in report.json; rename the table")
         doc[t.name] = _json_table(t, meta.get(t.name, {}))
-    return json.dumps(_clean(doc), indent=2, default=str, allow_nan=False)
+    return json.dumps(json_safe(doc), indent=2, default=str, allow_nan=False)
 
 
-def write_report(tables: list[Table], out_dir: Path, runs: list[Run] | None = None,
+def write_report(tables: list[ReportTable], out_dir: Path, runs: list[Run] | None = None,
                  claim: tuple[str, ...] = ()) -> list[Path]:
     """report.md, report.json and one csv per table, each written atomically; a file of that name that
     vla-bench did not write is never overwritten (``claim``: names the caller writes next, e.g. report.html)."""

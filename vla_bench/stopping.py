@@ -217,18 +217,14 @@ class Stop(Exception):
     """Raised from the runner's result callback when a rule holds: the backend stops dispatching episodes."""
 
 
-def _lost(result) -> bool:
-    from vla_bench.episode import INFRA_ERRORS
-
-    return result.error is not None and result.metrics.get("error_kind") in INFRA_ERRORS
-
-
 def start(store, rules: Iterable[str], episodes: list, done: dict[str, Any]) -> Monitor | None:
     """The monitor of a session run with ``--stop-when`` (None without), fed the finished episodes."""
     parsed = [parse_rule(r) for r in rules or ()]
     if not parsed:
         return None
-    mon = Monitor(parsed, [e.episode_id for e in episodes], skip=_lost)
+    from vla_bench.episode import is_lost
+
+    mon = Monitor(parsed, [e.episode_id for e in episodes], skip=is_lost)
     for e in episodes:
         if e.episode_id in done and mon.add(done[e.episode_id]):
             break
