@@ -1,4 +1,6 @@
-"""Success rates with Wilson intervals, CALVIN chain metrics, per-task breakdowns.
+"""Success rates with Wilson intervals, CALVIN chain metrics, per-task breakdowns, and the statistical tests
+the comparisons use (paired: exact McNemar, Newcombe's paired interval, paired t and bootstrap; unpaired:
+Newcombe's hybrid score interval, Fisher's exact test).
 
 Errored episodes (a crash, a bad action, a timeout after its retry) count as failures and are also
 counted separately, so an unstable policy or simulator cannot look better by crashing.
@@ -10,10 +12,16 @@ from collections import defaultdict
 from dataclasses import dataclass
 from typing import Iterable
 
+import numpy as np
+
 from vla_bench.types import EpisodeResult
 
+BOOTSTRAP_SEED = 0
+BOOTSTRAP_RESAMPLES = 10_000
+Z95 = 1.959963984540054
 
-def wilson(k: int, n: int, z: float = 1.959963984540054) -> tuple[float, float]:
+
+def wilson(k: int, n: int, z: float = Z95) -> tuple[float, float]:
     """Wilson score interval for k successes out of n (95% by default); (0, 1) when n == 0."""
     if n == 0:
         return 0.0, 1.0
@@ -120,3 +128,93 @@ def chain_metrics(results: Iterable[EpisodeResult], chain_len: int = 5,
 
 
 __all__ = ["wilson", "Rate", "success_rate", "per_task", "flag_rate", "chain_metrics", "ChainMetrics"]
+
+
+# ------------------------------------------------------------------ tests of two rates
+
+def mcnemar_exact(a_only: int, b_only: int) -> float:
+    """Two-sided exact McNemar p-value: binomial test of ``b_only`` of the discordant pairs against 1/2."""
+    from scipy.stats import binomtest
+
+    n = a_only + b_only
+    return 1.0 if n == 0 else float(binomtest(b_only, n, 0.5).pvalue)
+
+
+def newcombe_paired(both: int, a_only: int, b_only: int, neither: int, z: float = Z95) -> tuple[float, float]:
+    """95% interval for p_B − p_A from paired binary outcomes (Newcombe 1998, method 10, as worked in
+    Altman et al., *Statistics with confidence*, 2000: the Wilson score limits of each proportion combined
+    with the phi correlation of the pairs)."""
+    n = both + a_only + b_only + neither
+    if n == 0:
+        return -1.0, 1.0
+    pa, pb = (both + a_only) / n, (both + b_only) / n
+    la, ua = wilson(both + a_only, n, z)
+    lb, ub = wilson(both + b_only, n, z)
+    # rows: B success/fail; columns: A success/fail
+    r1, r2, c1, c2 = both + b_only, a_only + neither, both + a_only, b_only + neither
+    denom = r1 * r2 * c1 * c2
+    # phi of the pairs, with Newcombe's continuity adjustment of ad − bc (0 when it is within n/2 above 0)
+    adbc = both * neither - a_only * b_only
+    adj = adbc - n / 2 if adbc > n / 2 else (adbc if adbc < 0 else 0.0)
+    phi = adj / math.sqrt(denom) if denom else 0.0
+    d = pb - pa
+    lower = math.sqrt(max(0.0, (pb - lb) ** 2 - 2 * phi * (pb - lb) * (ua - pa) + (ua - pa) ** 2))
+    upper = math.sqrt(max(0.0, (ub - pb) ** 2 - 2 * phi * (ub - pb) * (pa - la) + (pa - la) ** 2))
+    return max(-1.0, d - lower), min(1.0, d + upper)
+
+
+def paired_bootstrap(x: np.ndarray, y: np.ndarray, seed: int = BOOTSTRAP_SEED,
+                     resamples: int = BOOTSTRAP_RESAMPLES) -> tuple[float, float]:
+    """Percentile 95% interval of mean(y − x), resampling pairs with replacement (deterministic)."""
+    d = np.asarray(y, float) - np.asarray(x, float)
+    n = len(d)
+    if n == 0:
+        return float("nan"), float("nan")
+    rng = np.random.default_rng(seed)
+    means = np.empty(resamples)
+    step = max(1, 2_000_000 // n)  # bounded memory: at most ~2M indices at once
+    for s in range(0, resamples, step):
+        k = min(step, resamples - s)
+        means[s:s + k] = d[rng.integers(0, n, size=(k, n))].mean(axis=1)
+    lo, hi = np.percentile(means, [2.5, 97.5])
+    return float(lo), float(hi)
+
+
+def paired_t(x: np.ndarray, y: np.ndarray) -> tuple[float, tuple[float, float], float]:
+    """Mean of y − x, its paired t 95% interval and two-sided p-value."""
+    from scipy import stats
+
+    d = np.asarray(y, float) - np.asarray(x, float)
+    n = len(d)
+    mean = float(d.mean()) if n else float("nan")
+    if n < 2:
+        return mean, (float("nan"), float("nan")), float("nan")
+    sd = float(d.std(ddof=1))
+    if sd == 0:
+        return mean, (mean, mean), 1.0 if mean == 0 else 0.0
+    half = float(stats.t.ppf(0.975, n - 1)) * sd / math.sqrt(n)
+    p = float(2 * stats.t.sf(abs(mean) / (sd / math.sqrt(n)), n - 1))
+    return mean, (mean - half, mean + half), p
+
+
+def newcombe_unpaired(ka: int, na: int, kb: int, nb: int, z: float = Z95) -> tuple[float, float]:
+    """95% interval for p_B − p_A from two independent samples (Newcombe 1998, hybrid score method 10:
+    the Wilson limits of each proportion combined in quadrature)."""
+    if not na or not nb:
+        return -1.0, 1.0
+    pa, pb = ka / na, kb / nb
+    la, ua = wilson(ka, na, z)
+    lb, ub = wilson(kb, nb, z)
+    d = pb - pa
+    lower = math.sqrt((pb - lb) ** 2 + (ua - pa) ** 2)
+    upper = math.sqrt((ub - pb) ** 2 + (pa - la) ** 2)
+    return max(-1.0, d - lower), min(1.0, d + upper)
+
+
+def fisher_exact(ka: int, na: int, kb: int, nb: int) -> float:
+    """Two-sided Fisher exact test of two independent success counts."""
+    from scipy.stats import fisher_exact as fe
+
+    if not na or not nb:
+        return 1.0
+    return float(fe([[ka, na - ka], [kb, nb - kb]]).pvalue)
