@@ -14,17 +14,11 @@ from vla_bench.types import VlaBenchError
 
 def _add_eval(sub) -> None:
     p = sub.add_parser("eval", help="evaluate a policy on a suite (resumes if the run directory exists)")
-    p.add_argument("--suite", required=True, help="suite name (see `vla-bench list`) or module:Class")
-    p.add_argument("--split", help="split (default: the suite's default)")
-    p.add_argument("--suite-arg", action="append", default=[], metavar="KEY=VALUE", help="suite option")
-    p.add_argument("--policy", default="random", help="policy name (see `vla-bench list`) or module:Class")
-    p.add_argument("--policy-arg", action="append", default=[], metavar="KEY=VALUE", help="policy option")
-    p.add_argument("--episodes", type=int, help="evaluate the first N episodes of the split (official order)")
-    p.add_argument("--episodes-per-task", type=int, help="the first N episodes of every task")
-    p.add_argument("--task", action="append", dest="tasks", help="restrict to this task: its name, or its id in the split's task list (repeatable)")
-    from vla_bench.record import add_selection_arguments
+    from vla_bench.runner import add_selection_arguments
 
     add_selection_arguments(p)
+    p.add_argument("--policy", default="random", help="policy name (see `vla-bench list`) or module:Class")
+    p.add_argument("--policy-arg", action="append", default=[], metavar="KEY=VALUE", help="policy option")
     p.add_argument("--allow-train-episodes", action="store_true",
                    help="evaluate episodes the policy was trained on (refused by default; a deviation of the run)")
     p.add_argument("--workers", type=int, default=1, help="worker processes (0 = run in this process)")
@@ -56,15 +50,12 @@ def _add_eval(sub) -> None:
 def _cmd_eval(args) -> int:
     from vla_bench import registry
     from vla_bench.registry import parse_options
-    from vla_bench.runner import EvalConfig, evaluate
+    from vla_bench.runner import EvalConfig, evaluate, selection_from_args
 
-    cfg = EvalConfig(suite=args.suite, policy=args.policy, split=args.split,
-                     suite_options=parse_options(args.suite_arg, "--suite-arg"),
+    cfg = EvalConfig(**selection_from_args(args), policy=args.policy,
                      policy_options=parse_options(args.policy_arg, "--policy-arg",
                                                   registry.secret_options("policy", args.policy)),
-                     episodes=args.episodes, episodes_per_task=args.episodes_per_task, tasks=args.tasks,
-                     episode_range=args.episode_range, episode_range_per_task=args.episode_range_per_task,
-                     episode_ids=args.episode_ids, allow_train_episodes=args.allow_train_episodes,
+                     allow_train_episodes=args.allow_train_episodes,
                      workers=args.workers, backend=args.backend, run_name=args.run_name,
                      results_dir=args.results_dir, video=args.video, retry_errors=args.retry_errors,
                      episode_timeout=args.episode_timeout, progress=not args.no_progress, label=args.label,

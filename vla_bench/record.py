@@ -32,6 +32,7 @@ from typing import Any
 
 import numpy as np
 
+from vla_bench.runner import EvalConfig, Selection, add_selection_arguments, evaluate, prepare, selection_from_args
 from vla_bench.types import (
     EpisodeResult,
     EpisodeSpec,
@@ -325,20 +326,11 @@ def build_dataset(root: Path, fps: float, robot_type: str = "", staged_dir: Path
 # ---------------------------------------------------------------------------------------------- driver
 
 
-@dataclass
-class RecordConfig:
-    suite: str
+@dataclass(kw_only=True)
+class RecordConfig(Selection):
     policy: str
     out: str
-    split: str | None = None
-    suite_options: dict[str, Any] = field(default_factory=dict)
     policy_options: dict[str, Any] = field(default_factory=dict)
-    episodes: int | None = None
-    episodes_per_task: int | None = None
-    tasks: list[str] | None = None
-    episode_range: str | None = None           # official indices A:B of the split
-    episode_range_per_task: str | None = None  # positions A:B within each task (e.g. LIBERO init states)
-    episode_ids: list[str] | None = None
     workers: int = 1
     image_size: int | None = 64
     keep: str = "success"
@@ -350,40 +342,25 @@ class RecordConfig:
 
 def record(cfg: RecordConfig) -> dict[str, Any]:
     """Run (or resume) the recording and (re)build the dataset; returns info.json's dict."""
-    from vla_bench.runner import EvalConfig, evaluate, prepare
 
     root = Path(cfg.out)
     rec = root / ".record"
     staged = rec / "staged"
-    ecfg = EvalConfig(suite=cfg.suite, policy=cfg.policy, split=cfg.split, suite_options=cfg.suite_options,
-                      policy_options=cfg.policy_options, episodes=cfg.episodes,
-                      episodes_per_task=cfg.episodes_per_task, tasks=cfg.tasks, workers=cfg.workers,
-                      episode_range=cfg.episode_range, episode_range_per_task=cfg.episode_range_per_task,
-                      episode_ids=cfg.episode_ids, run_name="run", results_dir=str(rec), progress=cfg.progress, label=f"record-{cfg.policy}",
+    ecfg = EvalConfig(**cfg.selection(), policy=cfg.policy, policy_options=cfg.policy_options, workers=cfg.workers,
+                      run_name="run", results_dir=str(rec), progress=cfg.progress, label=f"record-{cfg.policy}",
                       image_size=cfg.render_size,
                       observers=((OBSERVER, {"folder": str(staged.resolve()), "image_size": cfg.image_size,
                                              "keep": cfg.keep, "subtasks": cfg.subtasks,
                                              "cameras": cfg.cameras}),))
-    suite, split, _, protocol, manifest, _ = prepare(ecfg)
-    evaluate(ecfg)
+    prepared = prepare(ecfg)
+    suite, split, protocol, manifest = prepared.suite, prepared.split, prepared.protocol, prepared.manifest
+    evaluate(ecfg, prepared=prepared)
     source = {"suite": suite.name, "split": split, "suite_options": manifest["suite_options"],
               "protocol_fingerprint": protocol.fingerprint(), "policy": cfg.policy, "dataset": str(root.resolve())}
     info = build_dataset(root, float(protocol.control_hz), robot_type=cfg.suite, source=source)
     print(f"record: {info['total_episodes']} episodes, {info['total_frames']} frames, {info['total_tasks']} "
           f"tasks -> {root}", file=sys.stderr)
     return info
-
-
-def add_selection_arguments(p) -> None:
-    """The held-out selection options of ``eval`` and ``record`` (``runner.select_episodes``)."""
-    p.add_argument("--episode-range", metavar="START:STOP",
-                   help="episodes whose official index is in START..STOP-1 (e.g. CALVIN sequences 500:600)")
-    p.add_argument("--episode-range-per-task", metavar="START:STOP",
-                   help="episodes at positions START..STOP-1 within each task's official episodes (e.g. LIBERO "
-                        "init states 10:50 of every task)")
-    p.add_argument("--episode-ids", action="append", metavar="ID[,ID...]|@FILE",
-                   help="only these episode ids (as `vla-bench list SUITE --episodes` prints them); repeatable, "
-                        "@FILE reads one id per line")
 
 
 def dataset_source(root) -> dict[str, Any] | None:
@@ -401,16 +378,10 @@ def dataset_source(root) -> dict[str, Any] | None:
 def add_record_parser(sub) -> None:
     p = sub.add_parser("record", help="roll a policy through the runner and write a LeRobot v3.0 dataset "
                                       "(resumes if the dataset folder exists)")
-    p.add_argument("--suite", required=True)
-    p.add_argument("--split")
-    p.add_argument("--suite-arg", action="append", default=[], metavar="KEY=VALUE")
+    add_selection_arguments(p)
     p.add_argument("--policy", default=None, help="default: the suite's scripted expert (SUITE-expert)")
     p.add_argument("--policy-arg", action="append", default=[], metavar="KEY=VALUE")
     p.add_argument("--out", required=True, help="dataset folder")
-    p.add_argument("--episodes", type=int)
-    p.add_argument("--episodes-per-task", type=int)
-    p.add_argument("--task", action="append", dest="tasks", help="only episodes of this task: its name or its id in the split's task list (repeatable)")
-    add_selection_arguments(p)
     p.add_argument("--subtask", action="append", dest="subtasks",
                    help="keep only the frames of this subtask (repeatable; default: all)")
     p.add_argument("--workers", type=int, default=1)
@@ -427,12 +398,9 @@ def cmd_record(args) -> int:
 
     policy = args.policy or f"{args.suite}-expert"
     info = record(RecordConfig(
-        suite=args.suite, policy=policy, out=args.out, split=args.split,
-        suite_options=parse_options(args.suite_arg, "--suite-arg"),
-        policy_options=parse_options(args.policy_arg, "--policy-arg"), episodes=args.episodes,
-        episodes_per_task=args.episodes_per_task, tasks=args.tasks, workers=args.workers,
-        episode_range=args.episode_range, episode_range_per_task=args.episode_range_per_task,
-        episode_ids=args.episode_ids, image_size=args.image_size, keep=args.keep, subtasks=args.subtasks, cameras=args.cameras,
+        **selection_from_args(args), policy=policy, out=args.out,
+        policy_options=parse_options(args.policy_arg, "--policy-arg"), workers=args.workers,
+        image_size=args.image_size, keep=args.keep, subtasks=args.subtasks, cameras=args.cameras,
         render_size=args.render_size, progress=not args.no_progress))
     print(json.dumps({k: info[k] for k in ("total_episodes", "total_frames", "total_tasks", "fps")}))
     return 0

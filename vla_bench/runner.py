@@ -9,7 +9,8 @@ from __future__ import annotations
 
 import os
 import sys
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, fields
+from typing import NamedTuple
 from pathlib import Path
 from typing import Any, Iterable
 
@@ -20,19 +21,60 @@ from vla_bench.suite import check_split
 from vla_bench.types import EpisodeResult, EpisodeSpec, VlaBenchError
 
 
-@dataclass
-class EvalConfig:
+@dataclass(kw_only=True)
+class Selection:
+    """Which episodes of which suite: the part of a command that eval, record and ablate share (one definition,
+    one set of CLI flags, ``add_selection_arguments``). A selection is a subset of the split's official
+    episodes, in their official order, with their ids and seeds; it never changes the protocol."""
+
     suite: str
-    policy: str
     split: str | None = None
     suite_options: dict[str, Any] = field(default_factory=dict)
-    policy_options: dict[str, Any] = field(default_factory=dict)
     episodes: int | None = None
     episodes_per_task: int | None = None
     tasks: list[str] | None = None
     episode_range: str | None = None           # "A:B": official indices A..B-1 of the split
     episode_range_per_task: str | None = None  # "A:B": positions A..B-1 within each task (LIBERO init states)
     episode_ids: list[str] | None = None       # these episode ids (official order kept)
+
+    def selection(self) -> dict[str, Any]:
+        """This object's selection fields, e.g. to build an ``EvalConfig`` from a ``RecordConfig``."""
+        return {f.name: getattr(self, f.name) for f in fields(Selection)}
+
+
+def selection_from_args(args) -> dict[str, Any]:
+    """The ``Selection`` fields from the flags ``add_selection_arguments`` defines."""
+    from vla_bench.registry import parse_options
+
+    return dict(suite=args.suite, split=args.split, suite_options=parse_options(args.suite_arg, "--suite-arg"),
+                episodes=args.episodes, episodes_per_task=args.episodes_per_task, tasks=args.tasks,
+                episode_range=args.episode_range, episode_range_per_task=args.episode_range_per_task,
+                episode_ids=args.episode_ids)
+
+
+def add_selection_arguments(p) -> None:
+    """The selection flags of ``eval`` and ``record`` (``Selection``, ``select_episodes``)."""
+    p.add_argument("--suite", required=True, help="suite name (see `vla-bench list`) or module:Class")
+    p.add_argument("--split", help="split (default: the suite's default)")
+    p.add_argument("--suite-arg", action="append", default=[], metavar="KEY=VALUE", help="suite option")
+    p.add_argument("--episodes", type=int, help="the first N episodes of the selection (official order)")
+    p.add_argument("--episodes-per-task", type=int, help="the first N episodes of every task")
+    p.add_argument("--task", action="append", dest="tasks",
+                   help="restrict to this task: its name, or its id in the split's task list (repeatable)")
+    p.add_argument("--episode-range", metavar="START:STOP",
+                   help="episodes whose official index is in START..STOP-1 (e.g. CALVIN sequences 500:600)")
+    p.add_argument("--episode-range-per-task", metavar="START:STOP",
+                   help="episodes at positions START..STOP-1 within each task's official episodes (e.g. LIBERO "
+                        "init states 10:50 of every task)")
+    p.add_argument("--episode-ids", action="append", metavar="ID[,ID...]|@FILE",
+                   help="only these episode ids (as `vla-bench list SUITE --episodes` prints them); repeatable, "
+                        "@FILE reads one id per line")
+
+
+@dataclass(kw_only=True)
+class EvalConfig(Selection):
+    policy: str
+    policy_options: dict[str, Any] = field(default_factory=dict)
     allow_train_episodes: bool = False         # evaluate episodes the policy was trained on (a deviation)
     workers: int = 1
     backend: str = "local"
@@ -199,7 +241,19 @@ def check_run_name(name: str) -> str:
     return name
 
 
-def prepare(cfg: EvalConfig):
+class Prepared(NamedTuple):
+    """What ``prepare`` resolved: the suite object, split, the selected episodes, the protocol, the manifest to
+    write and the run folder."""
+
+    suite: Any
+    split: str
+    episodes: list[EpisodeSpec]
+    protocol: Any
+    manifest: dict[str, Any]
+    run_dir: Path
+
+
+def prepare(cfg: EvalConfig) -> Prepared:
     """Validate the config and build the manifest without running anything (cheap, no simulator)."""
     from vla_bench.store import build_manifest
 
@@ -240,7 +294,7 @@ def prepare(cfg: EvalConfig):
         if not cfg.label:
             manifest["label_auto"] = True
     name = check_run_name(cfg.run_name) if cfg.run_name is not None else _slug(f"{suite.name}-{split}-{cfg.policy}")
-    return suite, split, episodes, protocol, manifest, Path(cfg.results_dir) / name
+    return Prepared(suite, split, episodes, protocol, manifest, Path(cfg.results_dir) / name)
 
 
 def _range_text(value: Any, flag: str = "--episode-range") -> tuple[int, str]:
@@ -377,11 +431,12 @@ def _record_coverage(store, suite, split: str, episodes: list[EpisodeSpec]) -> N
     store.set_coverage(len(ids), note)
 
 
-def evaluate(cfg: EvalConfig, backend: Backend | None = None) -> Path:
-    """Run (or resume) an evaluation; returns the run directory. Finished episodes are never rerun."""
+def evaluate(cfg: EvalConfig, backend: Backend | None = None, prepared: Prepared | None = None) -> Path:
+    """Run (or resume) an evaluation; returns the run directory. Finished episodes are never rerun.
+    ``prepared``: ``prepare(cfg)``'s result when the caller already has it (it is not prepared twice)."""
     from vla_bench.store import RunStore, final_results
 
-    suite, split, episodes, protocol, manifest, run_dir = prepare(cfg)
+    suite, split, episodes, protocol, manifest, run_dir = prepared or prepare(cfg)
     store = RunStore.open(run_dir, manifest)
     try:
         _record_coverage(store, suite, split, episodes)
