@@ -195,123 +195,148 @@ class LocalBackend:
 
     def run(self, job: Job, episodes: list[EpisodeSpec], on_result: OnResult,
             on_ready: OnReady | None = None, attempts: dict[str, int] | None = None) -> None:
-        import multiprocessing as mp
         from multiprocessing.connection import wait
 
-        ctx = mp.get_context("spawn")
-        sockets = tempfile.TemporaryDirectory(prefix="vla-bench-") if job.policy_workers else None
-        if sockets is not None:  # the services listen on Unix sockets only this user can reach
-            job = replace(job, service_addresses=tuple(os.path.join(sockets.name, f"policy{i}.sock")
+        pool = _Pool(self, job, episodes, on_result, attempts or {})
+        try:
+            pool.services.start_all(on_ready)
+            if pool.job.service_addresses:
+                on_ready = None  # the served policy was recorded; workers report the same one
+            pool.slots = [pool.spawn() for _ in range(min(self.workers, len(pool.queue)))]
+            while pool.queue or any(s.current for s in pool.slots):
+                pool.services.check(None, self.max_worker_restarts)
+                pool.dispatch()
+                ready = wait(pool.waitables(), timeout=1.0)
+                for s in list(pool.slots):
+                    pool.tend(s, ready, on_ready)
+        finally:
+            pool.close()
+
+
+class _Pool:
+    """One ``LocalBackend.run``: the queue of (episode, attempt), the worker slots, the policy services."""
+
+    def __init__(self, backend: LocalBackend, job: Job, episodes: list[EpisodeSpec], on_result: OnResult,
+                 attempts: dict[str, int]):
+        import multiprocessing as mp
+
+        self.ctx = mp.get_context("spawn")
+        self.backend, self.on_result = backend, on_result
+        self.sockets = tempfile.TemporaryDirectory(prefix="vla-bench-") if job.policy_workers else None
+        if self.sockets is not None:  # the services listen on Unix sockets only this user can reach
+            job = replace(job, service_addresses=tuple(os.path.join(self.sockets.name, f"policy{i}.sock")
                                                         for i in range(job.policy_workers)),
                           service_authkey=os.urandom(16))
-        attempts = attempts or {}
-        queue = deque((s, attempts.get(s.episode_id, 1)) for s in episodes)
-        slots: list[_Slot] = []
-        restarts = 0
-        spawned = 0
-        services = _Services(ctx, job)
+        self.job = job
+        self.queue = deque((s, attempts.get(s.episode_id, 1)) for s in episodes)
+        self.slots: list[_Slot] = []
+        self.restarts = 0
+        self.spawned = 0
+        self.services = _Services(self.ctx, job)
 
-        def spawn() -> _Slot:
-            nonlocal spawned
-            parent, child = ctx.Pipe()
-            proc = ctx.Process(target=_worker_main, args=(job, child, spawned), daemon=True)
-            spawned += 1
-            proc.start()
-            child.close()
-            return _Slot(proc, parent)
+    def spawn(self) -> _Slot:
+        parent, child = self.ctx.Pipe()
+        proc = self.ctx.Process(target=_worker_main, args=(self.job, child, self.spawned), daemon=True)
+        self.spawned += 1
+        proc.start()
+        child.close()
+        return _Slot(proc, parent)
 
-        def finish(slot: _Slot, result: EpisodeResult) -> None:
-            spec, attempt = slot.current
-            slot.current = None
-            on_result(result)
-            if retryable(result, job.max_attempts):
-                queue.appendleft((spec, attempt + 1))
-                slot.retire = result.metrics.get("error_kind") != "service"  # a retry runs on a fresh worker
+    def finish(self, slot: _Slot, result: EpisodeResult) -> None:
+        spec, attempt = slot.current
+        slot.current = None
+        self.on_result(result)
+        if retryable(result, self.job.max_attempts):
+            self.queue.appendleft((spec, attempt + 1))
+            slot.retire = result.metrics.get("error_kind") != "service"  # a retry runs on a fresh worker
 
+    def dispatch(self) -> None:
+        for s in self.slots:
+            if s.ready and s.current is None and self.queue:
+                s.current = self.queue.popleft()
+                s.started = time.monotonic()
+                s.conn.send((s.current[0].to_dict(), s.current[1]))
+
+    def waitables(self) -> list:
+        return [s.conn for s in self.slots] + [s.proc.sentinel for s in self.slots] + self.services.sentinels()
+
+    def tend(self, s: _Slot, ready: list, on_ready: OnReady | None) -> None:
+        """Read what worker ``s`` sent; retire it after an error, replace it when it died or timed out."""
+        dead = False
+        if s.conn in ready or s.proc.sentinel in ready:
+            dead = self._drain(s, on_ready) or not s.proc.is_alive()
+        if s.retire and s.current is None and not dead:
+            try:
+                s.conn.send(None)  # the errored worker goes; a fresh one takes its place
+            except (OSError, BrokenPipeError):
+                pass
+            s.proc.join(10)
+            self.slots.remove(s)
+            s.conn.close()
+            if self.queue:
+                self.slots.append(self.spawn())
+            return
+        timed_out = bool(self.job.episode_timeout and s.current is not None
+                         and time.monotonic() - s.started > self.job.episode_timeout)
+        if timed_out:
+            s.proc.kill()
+            s.proc.join(5)
+            dead = True
+        if dead:
+            self._replace_dead(s, timed_out)
+
+    def _drain(self, s: _Slot, on_ready: OnReady | None) -> bool:
+        """Handle every message waiting on ``s``'s pipe; True when the pipe is broken (the worker is gone)."""
         try:
-            services.start_all(on_ready)
-            if job.service_addresses:
-                on_ready = None  # the served policy was recorded; workers report the same one
-            slots = [spawn() for _ in range(min(self.workers, len(queue)))]
-            while queue or any(s.current for s in slots):
-                services.check(None, self.max_worker_restarts)
-                for s in slots:
-                    if s.ready and s.current is None and queue:
-                        s.current = queue.popleft()
-                        s.started = time.monotonic()
-                        s.conn.send((s.current[0].to_dict(), s.current[1]))
-                ready = wait([s.conn for s in slots] + [s.proc.sentinel for s in slots] + services.sentinels(),
-                             timeout=1.0)
-                for s in list(slots):
-                    dead = False
-                    if s.conn in ready or s.proc.sentinel in ready:
-                        try:
-                            while s.conn.poll():
-                                kind, payload = s.conn.recv()
-                                if kind == "init_error":
-                                    raise VlaBenchError(f"could not start a worker: {payload}")
-                                if kind == "ready":
-                                    s.ready = True
-                                    if on_ready:
-                                        on_ready(payload)
-                                elif kind == "result":
-                                    finish(s, EpisodeResult.from_dict(payload))
-                        except (EOFError, OSError):
-                            dead = True
-                        if not s.proc.is_alive():
-                            dead = True
-                    if s.retire and s.current is None and not dead:
-                        try:
-                            s.conn.send(None)  # the errored worker goes; a fresh one takes its place
-                        except (OSError, BrokenPipeError):
-                            pass
-                        s.proc.join(10)
-                        slots.remove(s)
-                        s.conn.close()
-                        if queue:
-                            slots.append(spawn())
-                        continue
-                    timed_out = (job.episode_timeout and s.current is not None
-                                 and time.monotonic() - s.started > job.episode_timeout)
-                    if timed_out:
-                        s.proc.kill()
-                        s.proc.join(5)
-                        dead = True
-                    if not dead:
-                        continue
-                    s.proc.join(5)
-                    reason = (f"episode timed out after {job.episode_timeout:g} s" if timed_out
-                              else _exit_reason(s.proc.exitcode))
-                    if s.current is not None:
-                        spec, attempt = s.current
-                        finish(s, EpisodeResult(episode_id=spec.episode_id, index=spec.index, task=spec.task,
-                                                success=False, attempt=attempt,
-                                                error=f"WorkerCrash: {reason} while running this episode",
-                                                metrics={"error_kind": "crash"},
-                                                wall_time=time.monotonic() - s.started))
-                    elif not s.ready:
-                        raise VlaBenchError(f"a worker died while starting up ({reason})")
-                    slots.remove(s)
-                    s.conn.close()
-                    if queue and len(slots) < self.workers:
-                        restarts += 1
-                        if restarts > self.max_worker_restarts:
-                            raise VlaBenchError(f"workers died {restarts} times; giving up (last: {reason})")
-                        slots.append(spawn())
-        finally:
-            for s in slots:
-                try:
-                    s.conn.send(None)
-                except (OSError, BrokenPipeError):
-                    pass
-            for s in slots:
-                s.proc.join(10)
-                if s.proc.is_alive():
-                    s.proc.kill()
-                    s.proc.join(2)
-            services.stop()
-            if sockets is not None:
-                sockets.cleanup()
+            while s.conn.poll():
+                kind, payload = s.conn.recv()
+                if kind == "init_error":
+                    raise VlaBenchError(f"could not start a worker: {payload}")
+                if kind == "ready":
+                    s.ready = True
+                    if on_ready:
+                        on_ready(payload)
+                elif kind == "result":
+                    self.finish(s, EpisodeResult.from_dict(payload))
+        except (EOFError, OSError):
+            return True
+        return False
+
+    def _replace_dead(self, s: _Slot, timed_out: bool) -> None:
+        """A worker died (or was killed at its time-out): its episode fails as a crash, a fresh worker starts."""
+        job = self.job
+        s.proc.join(5)
+        reason = f"episode timed out after {job.episode_timeout:g} s" if timed_out else _exit_reason(s.proc.exitcode)
+        if s.current is not None:
+            spec, attempt = s.current
+            self.finish(s, EpisodeResult(episode_id=spec.episode_id, index=spec.index, task=spec.task,
+                                         success=False, attempt=attempt,
+                                         error=f"WorkerCrash: {reason} while running this episode",
+                                         metrics={"error_kind": "crash"}, wall_time=time.monotonic() - s.started))
+        elif not s.ready:
+            raise VlaBenchError(f"a worker died while starting up ({reason})")
+        self.slots.remove(s)
+        s.conn.close()
+        if self.queue and len(self.slots) < self.backend.workers:
+            self.restarts += 1
+            if self.restarts > self.backend.max_worker_restarts:
+                raise VlaBenchError(f"workers died {self.restarts} times; giving up (last: {reason})")
+            self.slots.append(self.spawn())
+
+    def close(self) -> None:
+        for s in self.slots:
+            try:
+                s.conn.send(None)
+            except (OSError, BrokenPipeError):
+                pass
+        for s in self.slots:
+            s.proc.join(10)
+            if s.proc.is_alive():
+                s.proc.kill()
+                s.proc.join(2)
+        self.services.stop()
+        if self.sockets is not None:
+            self.sockets.cleanup()
 
 
 def make_backend(name: str, workers: int, ray_address: str | None = None) -> Backend:
