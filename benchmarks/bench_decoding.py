@@ -113,7 +113,7 @@ def measure(fn, calls: int, device: str, warmup: int = 0, budget_s: float = floa
     return statistics.median(secs), statistics.median(fws), statistics.median(toks), max(peaks), len(secs)
 
 
-def main() -> None:
+def parse_args():
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--size", default="tiny", choices=["tiny", "released"],
                     help="tiny: 2 layers x 64 hidden on the CALVIN grids; released: Emu3 8B shape")
@@ -137,7 +137,35 @@ def main() -> None:
     ap.add_argument("--hidden", type=int, default=64)
     ap.add_argument("--layers", type=int, default=2)
     ap.add_argument("--skip", default="", help="comma list of rows to skip: ar, jacobi, id, sweep, released, batch")
-    args = ap.parse_args()
+    return ap.parse_args()
+
+
+def print_tables(rows, threads, args, cuda: bool, equal: int) -> None:
+    """One markdown table per thread count: each row's median call, forwards, tokens/s, peak memory."""
+    for ti, nt in enumerate(threads):
+        if not cuda:
+            torch.set_num_threads(nt)
+        print(f"### {nt} thread(s)\n" if not cuda else "")
+        print("| decoder | mask | batch | forwards / call | s / call | calls | tokens/s (paper count) | "
+              "tokens/s (equal work) | AR forwards / forwards | AR time / time | peak MB |")
+        print("|---|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|")
+        ar_ref = None
+        for name, rule, B, fn, core in rows:
+            if ti > 0 and not core and not args.all_rows_per_thread:
+                continue
+            s, fw, tok, peak, n = measure(fn, args.calls, args.device, args.warmup, args.row_budget)
+            if ar_ref is None and name.startswith("AR"):
+                ar_ref = (fw, s)
+            fr = f"{ar_ref[0] / fw:.1f}x" if ar_ref else "-"
+            # batch rows: AR's time for B observations is B sequential calls
+            tr = f"{ar_ref[1] * B / s:.2f}x" if ar_ref else "-"
+            print(f"| {name} | {rule} | {B} | {fw:.0f} | {s:.3f} | {n} | {tok / s:.1f} | {equal * B / s:.1f} | {fr} "
+                  f"| {tr} | {peak:.0f} |", flush=True)
+        print()
+
+
+def main() -> None:
+    args = parse_args()
     cuda = args.device.startswith("cuda")
     dtype = {"float32": torch.float32, "bfloat16": torch.bfloat16, "float16": torch.float16}[
         args.dtype or ("bfloat16" if cuda else "float32")]
@@ -215,26 +243,7 @@ def main() -> None:
     print(f"Window {L} positions (image {boa}, action {L - boa}); prefix {len(pre[0])} tokens; equal-work output "
           f"{equal} positions (image + BOA + {args.actions} actions + EOA).\n")
     with torch.no_grad():
-        for ti, nt in enumerate(threads):
-            if not cuda:
-                torch.set_num_threads(nt)
-            print(f"### {nt} thread(s)\n" if not cuda else "")
-            print("| decoder | mask | batch | forwards / call | s / call | calls | tokens/s (paper count) | "
-                  "tokens/s (equal work) | AR forwards / forwards | AR time / time | peak MB |")
-            print("|---|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|")
-            ar_ref = None
-            for name, rule, B, fn, core in rows:
-                if ti > 0 and not core and not args.all_rows_per_thread:
-                    continue
-                s, fw, tok, peak, n = measure(fn, args.calls, args.device, args.warmup, args.row_budget)
-                if ar_ref is None and name.startswith("AR"):
-                    ar_ref = (fw, s)
-                fr = f"{ar_ref[0] / fw:.1f}x" if ar_ref else "-"
-                # batch rows: AR's time for B observations is B sequential calls
-                tr = f"{ar_ref[1] * B / s:.2f}x" if ar_ref else "-"
-                print(f"| {name} | {rule} | {B} | {fw:.0f} | {s:.3f} | {n} | {tok / s:.1f} | {equal * B / s:.1f} | {fr} "
-                      f"| {tr} | {peak:.0f} |", flush=True)
-            print()
+        print_tables(rows, threads, args, cuda, equal)
     print(PAPER)
     print("The paper's 4.3x is a GPU (H100) wall-time figure. On a CPU a forward costs roughly in proportion to "
           "its tokens, so the ratio of forward passes and the ratio of wall time are reported separately.")
