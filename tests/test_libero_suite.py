@@ -98,12 +98,14 @@ def test_pixel_changing_options_are_deviations(suite):
     assert odd.fingerprint() != official.fingerprint()
     assert LiberoSuite(env_seed=0).protocol("libero_spatial").deviations == ()  # OpenVLA's seed, the default
     assert LiberoSuite(env_seed=7).protocol("libero_spatial").deviations == ("env_seed=7",)  # not openvla's
-    assert suite.options() == {"protocol": "openvla", "env_seed": 0, "image_size": 256, "hard_reset": True}
+    assert suite.options() == {"protocol": "openvla", "env_seed": 0, "image_size": 256, "hard_reset": True,
+                                "world_size": 1}
 
 
 def test_openpi_preset_seeds_7_and_is_its_own_protocol(suite):
     openpi = make_suite("libero", protocol="openpi")
-    assert openpi.options() == {"protocol": "openpi", "env_seed": 7, "image_size": 256, "hard_reset": True}
+    assert openpi.options() == {"protocol": "openpi", "env_seed": 7, "image_size": 256, "hard_reset": True,
+                                "world_size": 1}
     assert {e.seed for e in openpi.episodes("libero_goal")} == {7}
     p, official = openpi.protocol("libero_goal"), suite.protocol("libero_goal")
     assert p.deviations == () and p.constants["protocol"] == "openpi" and p.constants["env_seed"] == 7
