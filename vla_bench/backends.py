@@ -17,7 +17,7 @@ from dataclasses import dataclass, replace
 from typing import Any, Callable, Protocol
 
 from vla_bench.episode import Job, Worker, die_with_parent, quiet_fds, quiet_stdout, retryable
-from vla_bench.types import EpisodeResult, EpisodeSpec, VlaBenchError
+from vla_bench.types import EpisodeResult, EpisodeSpec, ErrorKind, VlaBenchError
 
 # --------------------------------------------------------------------------------------------- backends
 
@@ -248,7 +248,7 @@ class _Pool:
         self.on_result(result)
         if retryable(result, self.job.max_attempts):
             self.queue.appendleft((spec, attempt + 1))
-            slot.retire = result.metrics.get("error_kind") != "service"  # a retry runs on a fresh worker
+            slot.retire = result.error_kind != ErrorKind.SERVICE  # a retry runs on a fresh worker
 
     def dispatch(self) -> None:
         for s in self.slots:
@@ -312,7 +312,8 @@ class _Pool:
             self.finish(s, EpisodeResult(episode_id=spec.episode_id, index=spec.index, task=spec.task,
                                          success=False, attempt=attempt,
                                          error=f"WorkerCrash: {reason} while running this episode",
-                                         metrics={"error_kind": "crash"}, wall_time=time.monotonic() - s.started))
+                                         metrics={"error_kind": str(ErrorKind.CRASH)},
+                                         wall_time=time.monotonic() - s.started))
         elif not s.ready:
             raise VlaBenchError(f"a worker died while starting up ({reason})")
         self.slots.remove(s)

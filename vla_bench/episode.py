@@ -20,7 +20,7 @@ import numpy as np
 from vla_bench import registry
 from vla_bench.policy import Session, as_policy, describe
 from vla_bench.suite import EnvConfig
-from vla_bench.types import ActionError, EpisodeResult, EpisodeSpec, Observation, StepResult
+from vla_bench.types import ActionError, EpisodeResult, EpisodeSpec, ErrorKind, Observation, StepResult
 
 
 @dataclass(frozen=True)
@@ -144,14 +144,16 @@ def run_episode(env, policy, spec: EpisodeSpec, job: Job, attempt: int = 1,
             subtasks=list(summary.get("subtasks", [])), metrics=dict(summary.get("metrics", {})),
         )
     except Exception as exc:  # the episode fails with its reason; the run goes on
-        where = "action" if isinstance(exc, ActionError) else getattr(exc, "error_kind", "episode")
+        where = ErrorKind.ACTION if isinstance(exc, ActionError) else getattr(exc, "error_kind", ErrorKind.EPISODE)
+        if where not in set(ErrorKind):  # another library's attribute of that name
+            where = ErrorKind.EPISODE
         tb = traceback.extract_tb(exc.__traceback__)
         loc = f" (at {Path(tb[-1].filename).name}:{tb[-1].lineno})" if tb else ""
         result = EpisodeResult(
             episode_id=spec.episode_id, index=spec.index, task=spec.task, success=False,
             subtasks_completed=int(res.subtasks_completed) if res is not None else 0, steps=steps,
             attempt=attempt, error=f"{type(exc).__name__}: {exc}{loc}",
-            metrics={"error_kind": where},
+            metrics={"error_kind": str(where)},
         )
     if session is not None:
         try:
@@ -172,17 +174,17 @@ def make_observer(path: str, kwargs: dict[str, Any]) -> EpisodeObserver:
     return getattr(importlib.import_module(module), attr)(**kwargs)
 
 
-INFRA_ERRORS = ("service", "node_lost")  # the machine failed, not the policy: two more tries
+INFRA_ERRORS = (ErrorKind.SERVICE, ErrorKind.NODE_LOST)  # the machine failed, not the policy: two more tries
 
 
 def is_lost(result: EpisodeResult) -> bool:
     """An episode lost to the infrastructure (not the policy's fault): reports and stopping rules leave it out."""
-    return result.error is not None and result.metrics.get("error_kind") in INFRA_ERRORS
+    return result.error_kind in INFRA_ERRORS
 
 
 def retryable(result: EpisodeResult, max_attempts: int) -> bool:
-    kind = result.metrics.get("error_kind")
-    if result.error is None or kind == "action":
+    kind = result.error_kind
+    if result.error is None or kind == ErrorKind.ACTION:
         return False
     return result.attempt < max_attempts + (2 if kind in INFRA_ERRORS else 0)
 

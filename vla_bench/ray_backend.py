@@ -20,7 +20,7 @@ from ray.exceptions import ActorDiedError, ActorUnavailableError, RayActorError,
 
 from vla_bench.episode import Job, Worker, quiet_fds, quiet_stdout, retryable
 from vla_bench.policy import Session, SessionPolicy, as_policy
-from vla_bench.types import EpisodeResult, EpisodeSpec, Observation, VlaBenchError
+from vla_bench.types import EpisodeResult, EpisodeSpec, ErrorKind, Observation, VlaBenchError
 
 LOST = (RayActorError, ActorDiedError, ActorUnavailableError)
 
@@ -195,7 +195,7 @@ class RayBackend:
                     actor, spec, attempt, t0 = pending.pop(ref)
                     try:
                         result = EpisodeResult.from_dict(ray.get(ref))
-                        keep = result.error is None or result.metrics.get("error_kind") in ("action", "service")
+                        keep = result.error is None or result.error_kind in (ErrorKind.ACTION, ErrorKind.SERVICE)
                     except LOST as exc:
                         result = _lost(spec, attempt, t0, f"the env actor was lost ({type(exc).__name__}: "
                                                           f"{str(exc).splitlines()[0][:200]})")
@@ -206,7 +206,7 @@ class RayBackend:
                     if keep:
                         idle.append(actor)
                         continue
-                    if result.metrics.get("error_kind") != "node_lost":
+                    if result.error_kind != ErrorKind.NODE_LOST:
                         ray.kill(actor, no_restart=True)  # a retry runs on a fresh actor
                     if made - self.workers >= self.max_actor_restarts:
                         raise VlaBenchError(f"env actors were replaced {made - self.workers} times; giving up")
@@ -232,7 +232,7 @@ class RayBackend:
                 ray.kill(actor, no_restart=True)
                 result = EpisodeResult(spec.episode_id, spec.index, spec.task, False, attempt=attempt,
                                        error=f"WorkerCrash: episode timed out after {job.episode_timeout:g} s "
-                                             "while running this episode", metrics={"error_kind": "crash"})
+                                             "while running this episode", metrics={"error_kind": str(ErrorKind.CRASH)})
                 on_result(result)
                 if retryable(result, job.max_attempts):
                     queue.appendleft((spec, attempt + 1))
@@ -268,4 +268,4 @@ def _check_reachable(address: str, timeout: float = 5.0) -> None:
 def _lost(spec: EpisodeSpec, attempt: int, t0: float, reason: str) -> EpisodeResult:
     return EpisodeResult(spec.episode_id, spec.index, spec.task, False, attempt=attempt,
                          error=f"NodeLost: {reason} while running this episode",
-                         metrics={"error_kind": "node_lost"}, wall_time=time.monotonic() - t0)
+                         metrics={"error_kind": str(ErrorKind.NODE_LOST)}, wall_time=time.monotonic() - t0)

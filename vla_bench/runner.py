@@ -18,7 +18,7 @@ from vla_bench import registry, stopping
 from vla_bench.backends import Backend, make_backend
 from vla_bench.episode import INFRA_ERRORS, Job, retryable
 from vla_bench.suite import check_split
-from vla_bench.types import EpisodeResult, EpisodeSpec, VlaBenchError
+from vla_bench.types import EpisodeResult, EpisodeSpec, ErrorKind, VlaBenchError
 
 
 @dataclass(kw_only=True)
@@ -500,7 +500,7 @@ class _SameFailureGuard:
     OUTAGE = 3  # consecutive episodes lost to infrastructure (a policy server gone for good)
 
     def check(self, result: EpisodeResult) -> None:
-        lost = result.error is not None and result.metrics.get("error_kind") in INFRA_ERRORS
+        lost = result.error_kind in INFRA_ERRORS
         self.outage = self.outage + 1 if lost else 0
         if self.outage >= self.OUTAGE:
             raise VlaBenchError(
@@ -512,10 +512,10 @@ class _SameFailureGuard:
         self.seen.append(result)
         if len(self.seen) < self.FIRST or any(r.error is None for r in self.seen):
             return
-        kinds = {r.metrics.get("error_kind") for r in self.seen}
+        kinds = {r.error_kind for r in self.seen}
         keys = {(r.error.split(":", 1)[0], r.error.rsplit("(at ", 1)[-1] if "(at " in r.error else "")
                 for r in self.seen}
-        if len(keys) == 1 and not kinds & {"crash", *INFRA_ERRORS}:
+        if len(keys) == 1 and not kinds & {ErrorKind.CRASH, *INFRA_ERRORS}:
             raise VlaBenchError(
                 f"stopping: the first {self.FIRST} episodes all failed the same way, so the policy cannot "
                 f"run here:\n  {self.seen[-1].error}\nFinished episodes are saved; fix the policy and rerun "

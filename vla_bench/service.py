@@ -25,13 +25,13 @@ import numpy as np
 from vla_bench import registry
 from vla_bench.episode import die_with_parent
 from vla_bench.policy import Session, SessionPolicy, as_policy, describe
-from vla_bench.types import EpisodeSpec, Observation, VlaBenchError
+from vla_bench.types import EpisodeSpec, ErrorKind, Observation, VlaBenchError
 
 
 class PolicyServiceError(VlaBenchError):
     """The policy service could not answer (it crashed or went away); the episode is retried."""
 
-    error_kind = "service"
+    error_kind = ErrorKind.SERVICE
 
 
 @dataclass(frozen=True)

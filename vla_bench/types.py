@@ -12,6 +12,7 @@ import json
 import math
 from dataclasses import dataclass, field
 from collections.abc import Mapping
+from enum import StrEnum
 from typing import Any, Literal
 
 import numpy as np
@@ -232,6 +233,16 @@ class SubtaskResult:
     steps: int
 
 
+class ErrorKind(StrEnum):
+    """Why an episode did not finish normally (``EpisodeResult.metrics["error_kind"]``; stored as its string)."""
+
+    ACTION = "action"        # the policy returned an action the suite cannot execute: never retried
+    EPISODE = "episode"      # the policy or the simulator raised during the episode: retried once
+    CRASH = "crash"          # the worker process died (a segfault, the time-out's kill): retried once
+    SERVICE = "service"      # the policy service or server failed (infrastructure): two more tries
+    NODE_LOST = "node_lost"  # a Ray node went away (infrastructure): two more tries
+
+
 @dataclass
 class EpisodeResult:
     """One finished episode as stored. ``error`` is set when the episode did not finish normally."""
@@ -251,6 +262,15 @@ class EpisodeResult:
 
     def to_dict(self) -> dict[str, Any]:
         return dataclasses.asdict(self)
+
+    @property
+    def error_kind(self) -> ErrorKind | None:
+        """Why the episode did not finish (None when it did, or for a kind this version does not know)."""
+        kind = self.metrics.get("error_kind") if self.error is not None else None
+        try:
+            return ErrorKind(kind) if kind is not None else None
+        except ValueError:
+            return None
 
     @classmethod
     def from_dict(cls, d: dict[str, Any]) -> "EpisodeResult":

@@ -27,7 +27,7 @@ from typing import Any
 import numpy as np
 
 from vla_bench.policy import BasePolicy
-from vla_bench.types import ActionSpec, EpisodeSpec, Observation, VlaBenchError
+from vla_bench.types import ActionSpec, EpisodeSpec, ErrorKind, Observation, VlaBenchError
 
 from . import protocol as P
 from ..common import resize_image
@@ -40,7 +40,7 @@ class RemotePolicyError(VlaBenchError):
 class RemoteUnavailable(RemotePolicyError):
     """The server is unreachable or silent: an infrastructure loss, not a policy failure."""
 
-    error_kind = "service"
+    error_kind = ErrorKind.SERVICE
 
 
 class RemotePolicy(BasePolicy):
