@@ -31,7 +31,10 @@ $(VENV)/bin/activate:
 # torch is pinned: the CPU wheel; an unpinned torch would pull a multi-GB CUDA build.
 $(VENV)/.stamp-%: $(VENV)/bin/activate pyproject.toml setup.py
 	$(PIP) install -q torch==2.13.0
-	$(PIP) install -q -e '.[$*]'
+	@# setuptools prints an informational notice ("Editable installation ... folders with the same name") for
+	@# every editable install of a package_dir-mapped layout (suites/ -> vla_bench.suites); it is not a warning
+	@# about this project's configuration, so that one notice is filtered (any other warning still shows).
+	PYTHONWARNINGS="ignore:Editable installation" $(PIP) install -q -e '.[$*]'
 	@touch $@
 
 install-%: $(VENV)/.stamp-%
