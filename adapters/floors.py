@@ -44,6 +44,12 @@ class Recording:
         return sorted({t for t, _ in self.segments})
 
 
+def _position_column(names: list[str]) -> str:
+    """The column with a frame's position in its chain: ``subtask_position``; recordings made before it was
+    renamed (LeRobot reads ``subtask_index`` as an index into meta/subtasks.parquet) called it ``subtask_index``."""
+    return "subtask_position" if "subtask_position" in names else "subtask_index"
+
+
 def read_recording(data: str) -> Recording:
     import pyarrow as pa
     import pyarrow.parquet as pq
@@ -57,14 +63,15 @@ def read_recording(data: str) -> Recording:
     if not files or not efiles:
         raise VlaBenchError(f"{data}: no data/ or meta/episodes/ parquet files (an unfinished recording? rerun "
                             "its `vla-bench record` command)")
-    cols = ["action", "episode_index", "subtask_index"]
+    pos = _position_column(pq.read_schema(files[0]).names)
+    cols = ["action", "episode_index", pos]
     t = pa.concat_tables([pq.read_table(f, columns=cols) for f in files]).to_pydict()
     eps = pa.concat_tables([pq.read_table(f) for f in efiles]).to_pydict()
     names = {int(e): (list(s) if s else [str(task)]) for e, s, task in
              zip(eps["episode_index"], eps.get("subtasks", [None] * len(eps["episode_index"])),
                  eps.get("source_task", [""] * len(eps["episode_index"])))}
     actions = np.asarray(t["action"], dtype=np.float64)
-    ep, sub = np.asarray(t["episode_index"]), np.asarray(t["subtask_index"])
+    ep, sub = np.asarray(t["episode_index"]), np.asarray(t[pos])
     segments = []
     start = 0
     for i in range(1, len(ep) + 1):

@@ -152,7 +152,7 @@ def test_mean_trajectory_replays_the_time_indexed_mean_and_restarts_per_subtask(
     from vla_bench.adapters.floors import MeanTrajectoryPolicy
 
     t, eps = _frames(toy_data)
-    act, ep, sub = (np.asarray(t[k]) for k in ("action", "episode_index", "subtask_index"))
+    act, ep, sub = (np.asarray(t[k]) for k in ("action", "episode_index", "subtask_position"))
     chains = dict(zip(eps["episode_index"], eps["subtasks"]))
     seqs: dict[str, list] = {}
     for e in np.unique(ep):

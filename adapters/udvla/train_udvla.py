@@ -154,7 +154,7 @@ def load_lerobot(root, cameras: list[str]) -> Frames:
         images[c] = np.concatenate([iio.imread(f) for f in files])
         if len(images[c]) != len(t["index"]):
             raise VlaBenchError(f"{root}: video {key} has {len(images[c])} frames, the data {len(t['index'])}")
-    sub = np.asarray(t.get("subtask_index", [0] * len(t["index"])))
+    sub = np.asarray(t.get("subtask_position", t.get("subtask_index", [0] * len(t["index"]))))  # chain position
     return Frames(images=images, state=np.asarray(t["observation.state"], np.float32),
                   action=np.asarray(t["action"], np.float32), episode=np.asarray(t["episode_index"]),
                   subtask=sub, instruction=[names[i] for i in t["task_index"]], fps=float(info["fps"]))
