@@ -489,12 +489,15 @@ class Ablation:
         pol.act(obs[0])  # warm-up
         fw = pos = 0
         fallbacks = int(bool(pol.last_info.get("fast_fallback")))
+        per_call = []  # each timed call's decoding stats (policy.last_info)
         t0 = time.perf_counter()
         for o in obs[1:]:
             pol.act(o)
             fw += pol.last_info["forwards"]
             pos += pol.last_info["positions"]
             fallbacks += int(bool(pol.last_info.get("fast_fallback")))
+            per_call.append({k: pol.last_info.get(k) for k in ("forwards", "committed_per_step", "eoa_step",
+                                                               "after_eoa_commits")})
         dt = time.perf_counter() - t0
         k = max(1, len(obs) - 1)
         # FAST-valid: of these decodes (warm-up included), how many gave a valid FAST string, not the fallback
@@ -503,7 +506,7 @@ class Ablation:
                "fast_decodes": len(obs), "fast_fallbacks": fallbacks,
                "gen_window": pol.layout.gen_len, "threads": torch.get_num_threads(), "mask": pol.mask_rule,
                "decode_mask": "causal" if cell.decoder in ("ar", "jacobi") else pol.mask_rule,
-               "visual_cot": pol.layout.future_image}
+               "visual_cot": pol.layout.future_image, "decoding": pol.decoding(), "per_call": per_call}
         path.parent.mkdir(parents=True, exist_ok=True)
         path.write_text(json.dumps(out, indent=1))
         return out
@@ -642,6 +645,7 @@ def ablation_report(cfg: AblateConfig, ablation: str, out: Path) -> dict[str, An
                 row["decode_mask"] = "causal" if dec in ("ar", "jacobi") else b.get("mask")
                 row["decode_visual_cot"] = b.get("visual_cot")
                 row["decode_steps"] = b.get("steps") if dec == "jd3p" else (b.get("id_steps") if dec == "id" else None)
+                row["decoding"] = b.get("decoding")  # temperature, schedule, confidence, after_eoa (None: older run)
             else:
                 row.update({"n": 0, "successes": 0, "rate": None, "ci95": None, "pending": True})
             rows.append(row)

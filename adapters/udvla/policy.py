@@ -50,11 +50,12 @@ class UDVLAPolicy(BasePolicy):
     def __init__(self, checkpoint: str | None = None, decoder: str = "jd3p", steps: int | None = None,
                  image_steps: int | None = None, action_steps: int | None = None, seed: int = 42,
                  device: str = "cpu", dtype: str | None = None, variant: str | None = None, mask: str | None = None,
-                 kv_cache: bool | None = None, temperature: float = 1.0, suite: str | None = None,
+                 kv_cache: bool | None = None, temperature: float | None = None, suite: str | None = None,
                  image_keys: list[str] | None = None, fast_tokenizer: str | None = None,
                  normalizer: str | None = None, vq: str | None = None, tokenizer: str | None = None,
                  chunk: int | None = None, action_len: int | None = None, rotation: str = "maniskill3",
-                 on_decode_failure: str = "released") -> None:
+                 on_decode_failure: str = "released", confidence: str | None = None, schedule: str | None = None,
+                 after_eoa: str | None = None, noise: float | None = None) -> None:
         if decoder not in DECODERS:
             raise VlaBenchError(f"udvla: unknown decoder {decoder!r}; choose one of {', '.join(DECODERS)}")
         if str(device).startswith("cuda") and not torch.cuda.is_available():
@@ -64,6 +65,11 @@ class UDVLAPolicy(BasePolicy):
                                 f"'hold' (no motion, gripper unchanged), got {on_decode_failure!r}")
         # "hold" is a diagnostic: what the model's own decodes achieve, without the fallback chunk's motion
         self.on_decode_failure, self._last_gripper = on_decode_failure, None
+        # temperature of the committed token (0 = greedy): AR and Jacobi default to greedy, JD3P and ID to 1.0
+        if temperature is None:
+            temperature = 0.0 if decoder in ("ar", "jacobi") else 1.0
+        if float(temperature) < 0:
+            raise VlaBenchError(f"udvla: temperature must be >= 0, got {temperature!r}")
         self.decoder, self.seed, self.device, self.temperature = decoder, int(seed), device, float(temperature)
         self.dtype = _dtype(dtype)
         self._suite_opt = suite
@@ -88,6 +94,18 @@ class UDVLAPolicy(BasePolicy):
             self._load(Path(checkpoint), fast_tokenizer, vq)
         released = self.kind == "released"
         self.variant = variant or ("released" if released else "paper")
+        if self.variant not in ("paper", "released"):
+            raise VlaBenchError(f"udvla: variant must be 'paper' or 'released', got {self.variant!r}")
+        from vla_bench.adapters.udvla.jd3p import resolve_knobs
+
+        try:  # JD3P / ID knobs: each given value, else the variant's default (jd3p.DEFAULTS)
+            self.schedule, self.confidence, self.after_eoa = resolve_knobs(self.variant, schedule, confidence,
+                                                                           after_eoa)
+        except ValueError as exc:
+            raise VlaBenchError(f"udvla: {exc}") from None
+        if decoder == "id" and after_eoa is None:
+            self.after_eoa = "freeze"  # the two-stage decoder's action phase (as before)
+        self.noise = 1.0 if noise is None else float(noise)
         # A bundle trained under another rule (vla-bench ablate) decodes under it unless ``mask`` is given.
         trained_rule = self._train_config.get("mask_rule")
         self.mask_rule = mask or trained_rule or ("released" if released else "token_level")
@@ -285,14 +303,35 @@ class UDVLAPolicy(BasePolicy):
         window = self._window()
         if self.decoder in ("ar", "jacobi"):
             ctx = PrefixContext(self.backbone, prefix, "causal", use_cache=True)
-            return ar_decode(ctx, window) if self.decoder == "ar" else jacobi_decode(ctx, window, seed=self.seed)
+            if self.decoder == "ar":
+                return ar_decode(ctx, window, temperature=self.temperature, seed=self.seed)
+            return jacobi_decode(ctx, window, seed=self.seed, temperature=self.temperature)
         ctx = PrefixContext(self.backbone, prefix, self.mask_rule, use_cache=self.kv_cache,
-                            extra_action_id=self.variant == "released")
+                            extra_action_id=self.extra_action_id)
         if self.decoder == "id":
             return id_decode(ctx, window, image_steps=self.image_steps, action_steps=self.action_steps,
-                             seed=self.seed, temperature=self.temperature, variant=self.variant)
+                             seed=self.seed, temperature=self.temperature, variant=self.variant, **self._knobs())
         return jd3p_decode(ctx, window, steps=self.steps, seed=self.seed, temperature=self.temperature,
-                           variant=self.variant)
+                           variant=self.variant, **self._knobs())
+
+    @property
+    def extra_action_id(self) -> bool:
+        """The release allows V_a + 1 action ids (one below the FAST range, which no FAST string uses). Only a
+        released checkpoint gets it: in a bundle's layout that id is byte token 255 (text), never an action."""
+        return self.variant == "released" and self.kind == "released"
+
+    def _knobs(self) -> dict[str, Any]:
+        return {"schedule": self.schedule, "confidence": self.confidence, "after_eoa": self.after_eoa,
+                "noise": self.noise}
+
+    def decoding(self) -> dict[str, Any]:
+        """The decoding settings this policy runs with (recorded in ``config()`` and in every call's stats).
+        AR and Jacobi decode left to right and stop at EOA: no schedule, confidence or EOA rule applies."""
+        if self.decoder in ("ar", "jacobi"):
+            return {"decoder": self.decoder, "temperature": self.temperature, "schedule": None, "confidence": None,
+                    "after_eoa": None, "noise": None}
+        return {"decoder": self.decoder, "variant": self.variant, "temperature": self.temperature,
+                **self._knobs(), "noise": self.noise if self.variant == "released" else None}
 
     @torch.no_grad()
     def generate_batch(self, prefixes: list[torch.Tensor]):
@@ -303,10 +342,10 @@ class UDVLAPolicy(BasePolicy):
         from vla_bench.adapters.udvla.jd3p import jd3p_decode_batch
 
         bctx = BatchContext(self.backbone, prefixes, self.mask_rule, use_cache=self.kv_cache,
-                            extra_action_id=self.variant == "released")
+                            extra_action_id=self.extra_action_id)
         window = self._window()
         return jd3p_decode_batch(bctx, [window] * len(prefixes), steps=self.steps, seeds=self.seed,
-                                 temperature=self.temperature, variant=self.variant)
+                                 temperature=self.temperature, variant=self.variant, **self._knobs())
 
     def _to_actions(self, res) -> tuple[np.ndarray, dict]:
         lay, spec, s = self.layout, self.action_spec, self.settings
@@ -334,8 +373,11 @@ class UDVLAPolicy(BasePolicy):
             actions = held
         if gi is not None:
             self._last_gripper = float(actions[-1, gi])
+        per = list(res.info.get("committed_per_step") or [])
         info = {"fast_tokens": len(tokens), "fast_ok": ok, "fast_fallback": fallback, "positions": res.positions,
-                "forwards": res.forwards, "seconds": res.seconds}
+                "forwards": res.forwards, "seconds": res.seconds, "committed_per_step": per,
+                "max_committed_per_step": max(per, default=0), "eoa_step": res.info.get("eoa_step"),
+                "after_eoa_commits": res.info.get("after_eoa_commits", 0), "decoding": self.decoding()}
         return actions.astype(np.float64), info
 
     def act(self, obs: Observation) -> np.ndarray:
@@ -384,8 +426,8 @@ class UDVLAPolicy(BasePolicy):
         """One batched decode for several episodes, each a per-session copy of one policy (shared model,
         own action spec and last window): what the policy service calls for concurrent episodes."""
         head = policies[0]
-        same = all(p.backbone is head.backbone and (p.decoder, p.steps, p.chunk, p.settings) ==
-                   (head.decoder, head.steps, head.chunk, head.settings) for p in policies)
+        same = all(p.backbone is head.backbone and (p.decoder, p.steps, p.chunk, p.settings, p.decoding()) ==
+                   (head.decoder, head.steps, head.chunk, head.settings, head.decoding()) for p in policies)
         if not same:
             return [p.act(o) for p, o in zip(policies, observations)]
         for p in policies:
@@ -418,6 +460,6 @@ class UDVLAPolicy(BasePolicy):
         return {**self._options, "resolved": {
             "kind": self.kind, "suite": preset, "variant": self.variant, "mask": self.mask_rule,
             "kv_cache": self.kv_cache, "visual_cot": self.layout.future_image, "steps": self.steps,
-            "id_steps": [self.image_steps, self.action_steps],
+            "id_steps": [self.image_steps, self.action_steps], "decoding": self.decoding(),
             "chunk": self.chunk, "dtype": str(self.dtype).replace("torch.", ""), "fast": self.fast_source,
             "tokenizer": self.tokenizer_source, "layout": self.layout.to_dict()}}
