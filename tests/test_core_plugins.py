@@ -75,3 +75,22 @@ def test_builtin_plugin_commands_are_listed_and_parse_without_their_extras_loade
                           "build_parser().parse_args(['train', 'udvla', '--data', 'd', '--out', 'o']); "
                           "print('torch' in sys.modules)"], capture_output=True, text=True, timeout=120)
     assert out.returncode == 0 and out.stdout.strip() == "False", out.stderr  # parsers import no model code
+
+
+def test_eval_without_policy_runs_the_suites_expert(tmp_path):
+    """`vla-bench eval` and `record` default to the suite's declared expert (as `make eval` does); a suite that
+    declares none (the toy suite) gets random."""
+    import json
+
+    from vla_bench import registry
+    from vla_bench.cli import main
+
+    assert registry.default_policy("calvin") == "calvin-expert"
+    assert registry.default_policy("libero") == "libero-expert"
+    assert registry.default_policy("simpler") == "simpler-expert"
+    assert registry.default_policy("vla_bench.testing:ToySuite") == "random"
+    rc = main(["eval", "--suite", "calvin", "--episodes", "1", "--workers", "0", "--no-progress", "--no-report",
+               "--results-dir", str(tmp_path), "--run-name", "default"])
+    assert rc == 0
+    manifest = json.loads((tmp_path / "default" / "manifest.json").read_text())
+    assert manifest["policy"] == "calvin-expert"

@@ -17,7 +17,8 @@ def _add_eval(sub) -> None:
     from vla_bench.runner import add_selection_arguments
 
     add_selection_arguments(p)
-    p.add_argument("--policy", default="random", help="policy name (see `vla-bench list`) or module:Class")
+    p.add_argument("--policy", help="policy name (see `vla-bench list`) or module:Class (default: the suite's "
+                                    "scripted expert, e.g. calvin-expert; random for a suite without one)")
     p.add_argument("--policy-arg", action="append", default=[], metavar="KEY=VALUE", help="policy option")
     p.add_argument("--allow-train-episodes", action="store_true",
                    help="evaluate episodes the policy was trained on (refused by default; a deviation of the run)")
@@ -52,6 +53,8 @@ def _cmd_eval(args) -> int:
     from vla_bench.registry import parse_options
     from vla_bench.runner import EvalConfig, evaluate, selection_from_args
 
+    if args.policy is None:
+        args.policy = registry.default_policy(args.suite)
     cfg = EvalConfig(**selection_from_args(args), policy=args.policy,
                      policy_options=parse_options(args.policy_arg, "--policy-arg",
                                                   registry.secret_options("policy", args.policy)),

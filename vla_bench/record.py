@@ -545,7 +545,7 @@ def add_record_parser(sub) -> None:
     p = sub.add_parser("record", help="roll a policy through the runner and write a LeRobot v3.0 dataset "
                                       "(resumes if the dataset folder exists)")
     add_selection_arguments(p)
-    p.add_argument("--policy", default=None, help="default: the suite's scripted expert (SUITE-expert)")
+    p.add_argument("--policy", default=None, help="default: the suite's scripted expert (e.g. calvin-expert)")
     p.add_argument("--policy-arg", action="append", default=[], metavar="KEY=VALUE")
     p.add_argument("--out", required=True, help="dataset folder")
     p.add_argument("--subtask", action="append", dest="subtasks",
@@ -562,7 +562,9 @@ def add_record_parser(sub) -> None:
 def cmd_record(args) -> int:
     from vla_bench.registry import parse_options
 
-    policy = args.policy or f"{args.suite}-expert"
+    from vla_bench.registry import default_policy
+
+    policy = args.policy or default_policy(args.suite)
     info = record(RecordConfig(
         **selection_from_args(args), policy=policy, out=args.out,
         policy_options=parse_options(args.policy_arg, "--policy-arg"), workers=args.workers,

@@ -110,6 +110,12 @@ def commands(reserved: tuple[str, ...] = ()) -> dict[str, Command]:
     return out
 
 
+def default_policy(suite: str) -> str:
+    """The policy ``eval`` and ``record`` run when none is named: the suite's declared ``expert``, else
+    ``random``."""
+    return getattr(resolve("suite", suite), "expert", None) or "random"
+
+
 def suite_names() -> list[str]:
     return sorted(_table("suite"))
 

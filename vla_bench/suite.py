@@ -144,6 +144,8 @@ class Suite(Protocol):
     Listing episodes and protocols must not import the simulator (so `vla-bench list` and reports work
     without it); only ``make_env`` does. ``report`` is class-level data (the report reads it without
     building the suite); ``packages`` names the distributions whose versions the manifest records.
+    ``expert`` (optional, class-level): the registered name of the suite's scripted expert, the policy
+    ``vla-bench eval`` and ``record`` run when none is named.
     """
 
     name: str

@@ -48,6 +48,7 @@ class CalvinSuite(Configurable):
     first k subtasks; recording or evaluating single subtasks, e.g. a small trained model's first subtask)."""
 
     name = "calvin"
+    expert = "calvin-expert"  # what eval and record run when no --policy is named
     default_split = P.DEFAULT_SPLIT
     report = CALVIN_REPORT
     packages = P.PACKAGES

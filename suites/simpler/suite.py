@@ -46,6 +46,7 @@ class SimplerSuite(Configurable):
     """
 
     name = "simpler"
+    expert = "simpler-expert"  # what eval and record run when no --policy is named
     default_split = SPLIT
     report = SIMPLER_REPORT
     packages = P.PACKAGES
