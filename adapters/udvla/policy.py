@@ -7,6 +7,11 @@ or, when it is not given, from each episode (``EpisodeSpec.suite`` in ``reset``)
 every one can be overridden by an option. ``act_batch`` decodes B observations with one batched forward per
 JD3P step (per-sample masks, EOA and generators); it returns what B ``act`` calls return.
 
+Decoding knobs, the same names for every decoder (docs/udvla.md, "Decoding options"): ``temperature`` (0 =
+greedy; AR/Jacobi default 0, JD3P/ID 1.0), ``confidence``, ``schedule``, ``after_eoa``, ``noise`` (defaults from
+``variant``, ``jd3p.DEFAULTS``). ``decoding()`` records them in ``config()`` and in every call's ``last_info``,
+beside the call's ``forwards``, ``committed_per_step``, ``eoa_step`` and ``after_eoa_commits``.
+
 Without a checkpoint a tiny random model is built (seeded): real Emu3 code, tiny sizes, the FAST+
 tokenizer when the ``fast-plus`` asset resolves, byte-level instruction tokens. It produces well-formed,
 meaningless chunks.
