@@ -137,7 +137,7 @@ TINY_TRAIN = {"cameras": ["top"], "grids": [2], "vq_steps": 10, "vq_batch": 16, 
 
 
 def _cfg(data, out, **kw):
-    from vla_bench.adapters.udvla.ablate import AblateConfig
+    from vla_bench.adapters.udvla.ablate_config import AblateConfig
 
     d = {"dataset": str(data), "out": str(out), "train": dict(TINY_TRAIN), "seeds": [0],
          "eval": {"suite": TOY, "split": "main", "suite_args": {"chain": 1, "max_steps": 12, "num_episodes": 8},
@@ -149,7 +149,7 @@ def _cfg(data, out, **kw):
 
 
 def test_config_errors(tmp_path, toy_data, capsys):
-    from vla_bench.adapters.udvla.ablate import AblateConfig
+    from vla_bench.adapters.udvla.ablate_config import AblateConfig
     from vla_bench.cli import main
 
     with pytest.raises(VlaBenchError, match="unknown variant 'sideways' of ablation 'attention'"):
