@@ -61,7 +61,19 @@ $(VENV)/.stamp-testdeps: $(VENV)/.stamp-all
 	$(PIP) install -q --no-deps openpi-client==0.1.2
 	@touch $@
 
-test: install-all $(VENV)/.stamp-testdeps system
+# A second venv without torch (tests/test_policy_python.py): vla-bench's core and the remote extra only, as a
+# model's own venv would have them for --policy-python / `vla-bench serve`; built once (the stamp).
+CORE_VENV := .venv-core
+CORE_DEPS_PY := import tomllib; p = tomllib.load(open("pyproject.toml", "rb"))["project"]; \
+	print("\n".join(p["dependencies"] + p["optional-dependencies"]["remote"]))
+$(CORE_VENV)/.stamp: pyproject.toml setup.py
+	@command -v $(PYTHON_BIN) >/dev/null || { echo "need $(PYTHON_BIN) (Python 3.11)"; exit 1; }
+	rm -rf $(CORE_VENV) && $(PYTHON_BIN) -m venv $(CORE_VENV)
+	PYTHONWARNINGS="ignore:Editable installation" $(CORE_VENV)/bin/pip install -q -e . --no-deps
+	$(PYTHON_BIN) -c '$(CORE_DEPS_PY)' | xargs -d '\n' $(CORE_VENV)/bin/pip install -q
+	@touch $@
+
+test: install-all $(VENV)/.stamp-testdeps $(CORE_VENV)/.stamp system
 	$(PY) -m pytest -q $(ARGS)
 
 bench: install-all system
@@ -126,7 +138,7 @@ train-demo-eval: install-all
 train-demo: train-demo-record train-demo-train train-demo-eval
 
 clean:
-	rm -rf $(VENV) *.egg-info .pytest_cache
+	rm -rf $(VENV) $(CORE_VENV) *.egg-info .pytest_cache
 
 # The UD-VLA paper's ablations at small scale (docs/ablations.md): `vla-bench ablate --preset medium` on the
 # train-demo recording, one process per seed (one core each) into the same folder, then one run over all seeds

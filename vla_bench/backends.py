@@ -109,22 +109,30 @@ class _Services:
         if os.path.exists(addr):
             os.unlink(addr)
         cfg = ServiceConfig(addr, job.service_authkey, job.max_batch, job.max_wait_ms)
-        parent, child = self.ctx.Pipe()
-        proc = self.ctx.Process(target=serve_forever, args=(job.policy, job.policy_options, cfg, child),
-                                daemon=True)
-        proc.start()
-        child.close()
+        if job.policy_python:  # another interpreter: its own process (never a spawn of this one's sys.path)
+            proc, parent = _ExternalService.start(job.policy_python)
+            try:
+                parent.send((job.policy, job.policy_options, cfg))
+            except OSError:
+                pass  # it died at once: the recv below reports how
+        else:
+            parent, child = self.ctx.Pipe()
+            proc = self.ctx.Process(target=serve_forever, args=(job.policy, job.policy_options, cfg, child),
+                                    daemon=True)
+            proc.start()
+            child.close()
         if not parent.poll(600):
             proc.kill()
             raise VlaBenchError("the policy service did not start within 600 s")
         try:
             kind, payload = parent.recv()
-        except EOFError:
+        except (EOFError, OSError):  # OSError: a reset, when it died before reading what was sent
             proc.join(5)
             raise VlaBenchError(f"the policy service died while starting ({_exit_reason(proc.exitcode)})")
         if kind == "init_error":
             proc.join(5)
-            raise VlaBenchError(f"could not start the policy service: {payload}")
+            under = f" under --policy-python {job.policy_python}" if job.policy_python else ""
+            raise VlaBenchError(f"could not start the policy service{under}: {payload}")
         if on_ready:
             on_ready(payload)
         self.procs[i], self.ready[i] = proc, parent
@@ -134,7 +142,7 @@ class _Services:
             self.start(i, on_ready)
 
     def sentinels(self) -> list[Any]:
-        return [p.sentinel for p in self.procs if p is not None]
+        return [p.sentinel for p in self.procs if p is not None and p.sentinel is not None]
 
     def check(self, on_ready: OnReady | None, limit: int) -> None:
         """Restart any service that died (its in-flight episodes fail on their workers and are retried)."""
@@ -160,6 +168,60 @@ class _Services:
                 p.join(10)
                 if p.is_alive():
                     p.kill()
+
+
+class _ExternalService:
+    """A policy service under ``--policy-python``: a subprocess of that interpreter (only the core and the
+    policy are imported there) with the multiprocessing.Process surface ``_Services`` uses. Its control
+    connection is one end of a socketpair it inherits; the env workers reach it over its Unix socket."""
+
+    def __init__(self, popen):
+        self.popen = popen
+        try:  # readable when it exits (Linux >= 5.3); without it, check() still sees a death within 1 s
+            self.sentinel = os.pidfd_open(popen.pid)
+        except (AttributeError, OSError):
+            self.sentinel = None
+
+    @classmethod
+    def start(cls, python: str):
+        import socket
+        import subprocess
+        from multiprocessing.connection import Connection
+
+        ours, theirs = socket.socketpair()
+        code = "import sys; from vla_bench.service import _external_main; _external_main(int(sys.argv[1]))"
+        try:
+            popen = subprocess.Popen([python, "-c", code, str(theirs.fileno())], pass_fds=(theirs.fileno(),),
+                                     stdin=subprocess.DEVNULL)
+        except OSError as exc:
+            ours.close()
+            raise VlaBenchError(f"could not start the policy service with --policy-python {python}: {exc}") from None
+        finally:
+            theirs.close()
+        return cls(popen), Connection(ours.detach())
+
+    @property
+    def exitcode(self) -> int | None:
+        return self.popen.poll()
+
+    def is_alive(self) -> bool:
+        return self.popen.poll() is None
+
+    def join(self, timeout: float | None = None) -> None:
+        import subprocess
+
+        try:
+            self.popen.wait(timeout)
+        except subprocess.TimeoutExpired:
+            pass
+        if self.popen.returncode is not None and self.sentinel is not None:
+            os.close(self.sentinel)
+            self.sentinel = None
+
+    def kill(self) -> None:
+        if self.popen.poll() is None:
+            self.popen.kill()
+        self.join(5)
 
 
 def _exit_reason(code: int | None) -> str:

@@ -29,6 +29,9 @@ def _add_eval(sub) -> None:
     p.add_argument("--policy-workers", type=int, default=0,
                    help="serve the policy from N processes that batch the requests of all env workers "
                         "(0 = every env worker builds its own copy)")
+    p.add_argument("--policy-python", metavar="PYTHON",
+                   help="run the policy services (--policy-workers) under this interpreter, e.g. another venv's "
+                        "bin/python with vla-bench installed there (pip install -e <repo> --no-deps + core deps)")
     p.add_argument("--max-batch", type=int, default=8, help="largest batch a policy service runs (default 8)")
     p.add_argument("--max-wait-ms", type=float, default=20.0,
                    help="longest a request waits for others to join its batch (default 20 ms; a batch runs at "
@@ -63,7 +66,7 @@ def _cmd_eval(args) -> int:
                      results_dir=args.results_dir, video=args.video, retry_errors=args.retry_errors,
                      episode_timeout=args.episode_timeout, progress=not args.no_progress, label=args.label,
                      policy_workers=args.policy_workers, max_batch=args.max_batch, max_wait_ms=args.max_wait_ms,
-                     device=args.device, ray_address=args.ray_address)
+                     policy_python=args.policy_python, device=args.device, ray_address=args.ray_address)
     if args.stop_when:
         from vla_bench.stopping import parse_rule
 

@@ -46,6 +46,7 @@ class Job:
     service_authkey: bytes = b""
     max_batch: int = 8
     max_wait_ms: float = 20.0
+    policy_python: str | None = None  # the services' interpreter (--policy-python); None: this one
     # Observers built in each worker: ("module:Factory", keyword arguments) pairs (e.g. the dataset recorder).
     observers: tuple[tuple[str, dict[str, Any]], ...] = ()
 

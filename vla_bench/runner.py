@@ -88,6 +88,7 @@ class EvalConfig(Selection):
     policy_workers: int = 0      # 0: every env worker builds its own policy; N: N policy services
     max_batch: int = 8
     max_wait_ms: float = 20.0
+    policy_python: str | None = None  # the policy services' interpreter (its own venv); None: this one
     device: str | None = None    # passed to the policy as its ``device`` option
     ray_address: str | None = None
     image_size: int | None = None  # env image size (None: the policy's, else the protocol's)
@@ -106,6 +107,13 @@ class EvalConfig(Selection):
                                 f"{self.max_wait_ms:g}")
         if self.device is not None:
             self.policy_options = {**self.policy_options, "device": self.device}
+        if self.policy_python is not None:
+            if self.policy_workers < 1 or self.backend != "local":
+                raise VlaBenchError("--policy-python needs --policy-workers N (>= 1) on the local backend")
+            from vla_bench.service import check_interpreter
+
+            self.policy_python = os.path.abspath(self.policy_python)  # not resolved: a venv's python is a link
+            check_interpreter(self.policy_python)  # before any episode: a one-line error if it cannot serve
 
 
 def task_names(suite, split: str, tasks: Iterable[str]) -> list[str]:
@@ -447,7 +455,7 @@ def evaluate(cfg: EvalConfig, backend: Backend | None = None, prepared: Prepared
                   video_dir=str(run_dir / "videos") if cfg.video else None,
                   video_fps=protocol.control_hz, episode_timeout=cfg.episode_timeout,
                   policy_workers=cfg.policy_workers, max_batch=cfg.max_batch, max_wait_ms=cfg.max_wait_ms,
-                  image_size=cfg.image_size, observers=tuple(cfg.observers))
+                  policy_python=cfg.policy_python, image_size=cfg.image_size, observers=tuple(cfg.observers))
         records = store.records()
         done, attempts = {}, {}
         for r in records:

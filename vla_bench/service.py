@@ -143,9 +143,47 @@ def _error_text() -> str:
     return f"{type(exc).__name__}: {exc}{loc}"
 
 
-def serve_forever(policy_name: str, policy_options: dict[str, Any], config: ServiceConfig, ready=None) -> None:
+def check_interpreter(path: str) -> dict[str, str]:
+    """``--policy-python``: that interpreter must exist and import vla_bench's core (not the simulators).
+    Returns {"path", "python"} (its version); a one-line VlaBenchError says what to do otherwise."""
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    repo = Path(__file__).resolve().parent.parent
+    fix = f"install vla-bench there: {path} -m pip install -e {repo} --no-deps, then the core dependencies"
+    if not os.path.isfile(path) or not os.access(path, os.X_OK):
+        raise VlaBenchError(f"--policy-python {path}: no executable file there (give a Python 3.11 interpreter, "
+                            "e.g. .venv-other/bin/python)")
+    code = "import sys, vla_bench.service; print(sys.version.split()[0])"
+    try:
+        out = subprocess.run([path, "-c", code], capture_output=True, text=True, timeout=120,
+                             stdin=subprocess.DEVNULL)
+    except (OSError, subprocess.SubprocessError) as exc:
+        raise VlaBenchError(f"--policy-python {path}: cannot run it ({exc}); {fix}") from None
+    if out.returncode != 0:
+        why = (out.stderr.strip().splitlines() or [f"exit code {out.returncode}"])[-1]
+        raise VlaBenchError(f"--policy-python {path} cannot import vla_bench ({why}); {fix}")
+    return {"path": path, "python": out.stdout.strip()}
+
+
+def _external_main(fd: int) -> None:
+    """The entry of a service started under another interpreter (``--policy-python``): the parent sends
+    (policy, options, ServiceConfig) on the inherited socket ``fd``, which then serves as ``ready``."""
+    import sys
+    from multiprocessing.connection import Connection as _Conn
+
+    conn = _Conn(fd)
+    policy, options, config = conn.recv()
+    serve_forever(policy, options, config, conn,
+                  interpreter={"path": sys.executable, "python": sys.version.split()[0]})
+
+
+def serve_forever(policy_name: str, policy_options: dict[str, Any], config: ServiceConfig, ready=None,
+                  interpreter: dict[str, str] | None = None) -> None:
     """Build the policy, listen on ``config.address`` and answer until the parent sends None on ``ready``
-    or goes away. ``ready`` (a Connection) gets ("ready", describe(policy)) or ("init_error", message)."""
+    or goes away. ``ready`` (a Connection) gets ("ready", describe(policy)) or ("init_error", message).
+    ``interpreter`` (the Python it runs under, when not the driver's) is added to the description."""
     signal.signal(signal.SIGINT, signal.SIG_IGN)
     die_with_parent()
     try:
@@ -157,6 +195,8 @@ def serve_forever(policy_name: str, policy_options: dict[str, Any], config: Serv
             ready.send(("init_error", msg))
         return
     info = describe(policy, policy_name)
+    if interpreter:
+        info = {**info, "interpreter": interpreter}
     batcher = Batcher(policy, config.max_batch, config.max_wait_ms)
     conns: list[Connection] = []
     owner: dict[str, Connection] = {}
