@@ -176,7 +176,7 @@ def test_config_errors(tmp_path, toy_data, capsys):
     cfg = AblateConfig.from_yaml(None, {"dataset": str(toy_data), "eval.episodes_per_task": "2", "seeds": "0,1"},
                                  preset="small")
     assert cfg.eval.episodes_per_task == 2 and cfg.seeds == [0, 1] and cfg.train["hidden_size"] == 96
-    assert cfg.eval.suite_args == {"chain_length": 1} and len(cfg.eval.tasks) == 8
+    assert cfg.eval.suite_options == {"chain_length": 1} and len(cfg.eval.tasks) == 8
 
 
 # ---------------------------------------------------------------------------------------------- end to end
@@ -315,3 +315,20 @@ def test_ablate_calvin_cell(tmp_path):
     assert row["trained_mask"] == "bidirectional" and row["paper_avg_len"] == 4.32
     man = json.loads((tmp_path / "ab" / "runs" / "bidirectional-jd3p-s0" / "manifest.json").read_text())
     assert man["suite_options"] == {"chain_length": 1} or "chain_length" in json.dumps(man)
+
+
+def test_ablate_selection_is_the_runners_with_held_out_ranges(toy_data):
+    """ablate's eval block is a runner Selection: the older key suite_args still reads, and the held-out
+    selection of `vla-bench eval` (ranges, ids) reaches the runner."""
+    from vla_bench.adapters.udvla.ablate_config import AblateConfig, EvalSelection
+    from vla_bench.runner import Selection, selected
+
+    assert issubclass(EvalSelection, Selection)
+    cfg = AblateConfig.from_dict({"dataset": str(toy_data), "eval": {"suite": TOY, "split": "main", "episodes_per_task": None,
+                                                           "suite_args": {"num_episodes": 8},
+                                                           "episode_range": "2:6"}})
+    assert cfg.eval.suite_options == {"num_episodes": 8}
+    _, _, episodes, _ = selected(Selection(**cfg.eval.selection()))
+    assert [e.index for e in episodes] == [2, 3, 4, 5]
+    with pytest.raises(VlaBenchError, match="both suite_args and suite_options"):
+        AblateConfig.from_dict({"dataset": str(toy_data), "eval": {"suite_args": {}, "suite_options": {}}})

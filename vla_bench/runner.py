@@ -249,6 +249,20 @@ def check_run_name(name: str) -> str:
     return name
 
 
+def selected(sel: Selection) -> tuple[Any, str, list[EpisodeSpec], tuple]:
+    """(suite object, split, the selected episodes in official order, (range, range per task, ids) as the
+    manifest records them) of a ``Selection``; cheap, no simulator."""
+    suite = registry.make_suite(sel.suite, **sel.suite_options)
+    split = check_split(suite, sel.split)
+    episode_ids = episode_id_list(sel.episode_ids)
+    rng = None if sel.episode_range is None else "%d:%s" % _range_text(sel.episode_range)
+    rng_task = (None if sel.episode_range_per_task is None
+                else "%d:%s" % _range_text(sel.episode_range_per_task, "--episode-range-per-task"))
+    episodes = select_episodes(suite, split, sel.episodes, sel.episodes_per_task, sel.tasks, rng, rng_task,
+                               episode_ids)
+    return suite, split, episodes, (rng, rng_task, episode_ids)
+
+
 class Prepared(NamedTuple):
     """What ``prepare`` resolved: the suite object, split, the selected episodes, the protocol, the manifest to
     write and the run folder."""
@@ -265,14 +279,7 @@ def prepare(cfg: EvalConfig) -> Prepared:
     """Validate the config and build the manifest without running anything (cheap, no simulator)."""
     from vla_bench.store import build_manifest
 
-    suite = registry.make_suite(cfg.suite, **cfg.suite_options)
-    split = check_split(suite, cfg.split)
-    episode_ids = episode_id_list(cfg.episode_ids)
-    rng = None if cfg.episode_range is None else "%d:%s" % _range_text(cfg.episode_range)
-    rng_task = (None if cfg.episode_range_per_task is None
-                else "%d:%s" % _range_text(cfg.episode_range_per_task, "--episode-range-per-task"))
-    episodes = select_episodes(suite, split, cfg.episodes, cfg.episodes_per_task, cfg.tasks, rng, rng_task,
-                               episode_ids)
+    suite, split, episodes, (rng, rng_task, episode_ids) = selected(cfg)
     if cfg.episodes is not None and cfg.episodes > len(episodes):
         what = "the selected tasks have" if cfg.tasks or cfg.episodes_per_task else "the split has"
         print(f"vla-bench: note: --episodes {cfg.episodes}: {what} {len(episodes)} episodes; evaluating all "

@@ -120,9 +120,8 @@ class Ablation:
         self.log(f"eval {run_name}: {policy}, {ev.suite} {ev.split or ''} "
                  f"{expected if expected is not None else '?'} episodes, {ev.workers} worker(s)")
         t0 = time.time()
-        evaluate(EvalConfig(suite=ev.suite, split=ev.split, policy=policy, suite_options=dict(ev.suite_args),
-                            policy_options=options, episodes=ev.episodes, episodes_per_task=ev.episodes_per_task,
-                            tasks=ev.tasks, workers=ev.workers, run_name=run_name,
+        evaluate(EvalConfig(**ev.selection(), policy=policy, policy_options=options, workers=ev.workers,
+                            run_name=run_name,
                             allow_train_episodes=ev.allow_train_episodes,
                             results_dir=str(self.out / "runs"), episode_timeout=ev.episode_timeout,
                             progress=self.progress, label=label))
@@ -132,13 +131,9 @@ class Ablation:
     def _expected_episodes(self) -> int | None:
         if getattr(self, "_n_expected", None) is None:
             try:
-                from vla_bench.registry import make_suite
-                from vla_bench.runner import select_episodes
+                from vla_bench.runner import Selection, selected
 
-                ev = self.cfg.eval
-                suite = make_suite(ev.suite, **dict(ev.suite_args))
-                split = ev.split or suite.default_split
-                self._n_expected = len(select_episodes(suite, split, ev.episodes, ev.episodes_per_task, ev.tasks))
+                self._n_expected = len(selected(Selection(**self.cfg.eval.selection()))[2])
             except Exception:  # the runner will say what is wrong
                 self._n_expected = None
         return self._n_expected

@@ -7,6 +7,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from vla_bench.runner import Selection
 from vla_bench.types import VlaBenchError
 
 
@@ -64,7 +65,7 @@ PRESETS: dict[str, dict[str, Any]] = {
         "seeds": [0, 1],
         "ablations": {"attention": ["causal", "bidirectional", "hybrid"], "visual_cot": ["null", "future_image"],
                       "decoding": ["ar", "jacobi", "id", "jd3p"]},
-        "eval": {"suite": "calvin", "split": "D_D", "suite_args": {"chain_length": 1}, "tasks": CALVIN_ARTICULATED,
+        "eval": {"suite": "calvin", "split": "D_D", "suite_options": {"chain_length": 1}, "tasks": CALVIN_ARTICULATED,
                  "episodes_per_task": 4, "workers": 1, "steps": 24, "id_steps": [24, 12]},
         "speed_calls": 12, "threads": 1,
     },
@@ -76,7 +77,7 @@ PRESETS: dict[str, dict[str, Any]] = {
         "seeds": [0],
         "ablations": {"attention": ["causal", "bidirectional", "hybrid"], "visual_cot": ["null", "future_image"],
                       "decoding": ["ar", "jacobi", "id", "jd3p"]},
-        "eval": {"suite": "calvin", "split": "D_D", "suite_args": {"chain_length": 1}, "tasks": CALVIN_ARTICULATED,
+        "eval": {"suite": "calvin", "split": "D_D", "suite_options": {"chain_length": 1}, "tasks": CALVIN_ARTICULATED,
                  "episodes_per_task": 1, "workers": 1, "steps": 24, "id_steps": [24, 12]},
         "speed_calls": 6, "threads": 1,
     },
@@ -86,16 +87,16 @@ PRESETS: dict[str, dict[str, Any]] = {
 # ---------------------------------------------------------------------------------------------- config
 
 
-@dataclass
-class EvalSelection:
-    """Which episodes every variant is evaluated on (identical for all) and how."""
+@dataclass(kw_only=True)
+class EvalSelection(Selection):
+    """Which episodes every variant is evaluated on (identical for all: a ``vla_bench.runner.Selection``, with
+    the held-out ranges and ids of ``eval``) and how. ``suite_args`` is accepted as the older spelling of
+    ``suite_options`` in a config file."""
 
     suite: str = "calvin"
     split: str | None = "D_D"
-    suite_args: dict[str, Any] = field(default_factory=lambda: {"chain_length": 1})
-    tasks: list[str] | None = None
+    suite_options: dict[str, Any] = field(default_factory=lambda: {"chain_length": 1})
     episodes_per_task: int | None = 4
-    episodes: int | None = None
     workers: int = 1
     steps: int = 24                    # JD3P steps
     id_steps: list[int] | None = None  # ID image + action steps (default: steps, steps // 2, as train_report)
@@ -169,6 +170,11 @@ class AblateConfig:
         ev = data.pop("eval", None) or {}
         if not isinstance(ev, dict):
             raise VlaBenchError("ablate config: eval must be a mapping of EvalSelection fields")
+        ev = dict(ev)
+        if "suite_args" in ev:  # the older spelling
+            if "suite_options" in ev:
+                raise VlaBenchError("ablate config: eval has both suite_args and suite_options; keep suite_options")
+            ev["suite_options"] = ev.pop("suite_args")
         eknown = {f.name for f in dataclasses.fields(EvalSelection)}
         bad = sorted(set(ev) - eknown)
         if bad:
@@ -181,10 +187,11 @@ class AblateConfig:
             ev["tasks"] = [t for t in ev["tasks"].split(",") if t]
         if isinstance(ev.get("id_steps"), str):
             ev["id_steps"] = [_int(x, "eval.id_steps") for x in ev["id_steps"].split(",")]
-        if isinstance(ev.get("suite_args"), str):  # --set eval.suite_args=chain_length=1
+        if isinstance(ev.get("suite_options"), str):  # --set eval.suite_options=chain_length=1
             from vla_bench.registry import parse_options
 
-            ev["suite_args"] = parse_options([x for x in ev["suite_args"].split(",") if x], "eval.suite_args")
+            ev["suite_options"] = parse_options([x for x in ev["suite_options"].split(",") if x],
+                                                "eval.suite_options")
         if isinstance(data.get("baselines"), str):
             data["baselines"] = [b for b in data["baselines"].split(",") if b]
         if data.get("baselines") is None and "baselines" in data:

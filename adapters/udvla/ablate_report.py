@@ -175,7 +175,7 @@ def report_markdown(rep: dict[str, Any]) -> str:
     a = rep["ablation"]
     ev = rep["config"]["eval"]
     lines = [f"### {TITLES[a]}", "",
-             f"{ev['suite']} {ev.get('split') or ''}, suite args {ev.get('suite_args') or {}}, "
+             f"{ev['suite']} {ev.get('split') or ''}, suite options {ev.get('suite_options', ev.get('suite_args')) or {}}, "
              f"{ev.get('episodes_per_task') or '-'} episodes per task of "
              f"{', '.join(ev.get('tasks') or ['all tasks'])}; JD3P {ev['steps']} steps. Success: the episode's "
              "success (with chain_length=1: the first subtask), Wilson 95% interval. Paper: CALVIN ABCD->D avg. "
