@@ -405,16 +405,19 @@ def _away_from_drawer(p, obj: str) -> "Nudge | None":
     return None
 
 
+def _box(o: dict) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """An object's world box (lo, hi), its own-frame extent, its rotation matrix and its box centre."""
+    lo, hi = o["aabb"]
+    llo, lhi = o["local_aabb"]
+    return lo, hi, lhi - llo, Rotation.from_quat(o["quat"]).as_matrix(), (lo + hi) / 2
+
+
 def grasp_pose(p, obj: str, rot: np.ndarray, q, attempts: int, preclose: bool, high_grasp: bool,
                g: Grasp) -> tuple[np.ndarray, np.ndarray]:
     """Grasp point (eef target) and finger axis for the object to pick; sets ``g``'s pivots / swings /
     preclose."""
     o = p["objects"][obj]
-    lo, hi = o["aabb"]
-    llo, lhi = o["local_aabb"]
-    extent = lhi - llo
-    body = Rotation.from_quat(o["quat"]).as_matrix()
-    centre = (lo + hi) / 2
+    lo, hi, extent, body, centre = _box(o)
     height = hi[2] - lo[2]
     if "handle" in o:  # a long handle (a frying pan): pinch it across, at its middle
         h = o["handle"]
@@ -454,11 +457,8 @@ def _rim_grasp(p, obj: str, current: np.ndarray, attempts: int) -> tuple[np.ndar
     is too wide for the open fingers (the tall red mug). Retries try the wall a quarter turn round, then the
     opposite sides (walls of a drawer, ...). (point, axis)."""
     o = p["objects"][obj]
-    lo, hi = o["aabb"]
+    lo, hi, extent, body, centre = _box(o)
     llo, lhi = o["local_aabb"]
-    extent = lhi - llo
-    body = Rotation.from_quat(o["quat"]).as_matrix()
-    centre = (lo + hi) / 2
     inside = any(_within(lo, centre, f) for f in p["objects"].values())
     # in a drawer: its front and the cabinet block one axis
     order = [(0, 1), (1, 1), (0, -1), (1, -1)]
