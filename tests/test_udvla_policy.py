@@ -170,3 +170,26 @@ def test_on_decode_failure_hold_stops_the_arm_only_for_fallback_chunks(monkeypat
     absolute = ActionSpec(dim=7, low=(-1.0,) * 7, high=(1.0,) * 7, gripper_index=6, mode="absolute")
     with pytest.raises(VlaBenchError, match="relative"):
         make_policy("udvla", steps=4, on_decode_failure="hold").reset(_episode(), absolute)
+
+
+def test_bundle_reads_its_training_cameras_unflipped_on_libero(tmp_path, policy):
+    """A bundle trained here saw the env's frames as given, in its config's camera order: on LIBERO it must not
+    get the release's 180-degree flip nor the preset's camera order."""
+    from vla_bench.adapters.udvla.checkpoint import save_bundle
+
+    cams = ["robot0_eye_in_hand_image", "agentview_image"]
+    save_bundle(tmp_path / "ck", policy.backbone, {"chunk": 10, "train_config": {"cameras": cams}},
+                normalizer=policy.normalizer, fast=policy.fast, vq=policy.vq)
+    b = make_policy("udvla", checkpoint=str(tmp_path / "ck"), steps=6)
+    spec = ActionSpec(dim=7, low=(-1.0,) * 7, high=(1.0,) * 7, gripper_index=6,
+                      gripper_convention="-1 open, +1 close", binary_gripper=True)
+    b.reset(_episode("libero"), spec)
+    rng = np.random.default_rng(5)
+    frames = {k: rng.integers(0, 256, (32, 32, 3), dtype=np.uint8) for k in cams}
+    obs = Observation(images=frames, proprio=np.zeros(8), instruction="turn on the stove")
+    assert b.image_keys == tuple(cams) and not b.rotate180
+    got = b._images(obs)
+    assert [g.tobytes() for g in got] == [frames[k].tobytes() for k in cams]
+    # the released preset still flips LIBERO's frames
+    r = make_policy("udvla", steps=6, suite="libero")
+    assert r.settings.rotate180 and r.kind != "bundle" and r.rotate180

@@ -248,7 +248,15 @@ class UDVLAPolicy(BasePolicy):
 
     @property
     def image_keys(self) -> tuple[str, ...]:
-        return self.image_keys_opt or self.settings.image_keys
+        # a bundle reads the cameras it was trained on, in its training order
+        trained = tuple(self._train_config.get("cameras") or ()) if self.kind == "bundle" else ()
+        return self.image_keys_opt or trained or self.settings.image_keys
+
+    @property
+    def rotate180(self) -> bool:
+        # the release flips LIBERO's frames (its training data was flipped); a bundle trained here saw the
+        # frames as the env gives them
+        return self.settings.rotate180 and self.kind != "bundle"
 
     # ---- policy API
     def reset(self, episode: EpisodeSpec, action_spec: ActionSpec) -> None:
@@ -279,7 +287,7 @@ class UDVLAPolicy(BasePolicy):
             raise VlaBenchError(f"udvla: observation has no camera {missing[0]!r} (it has "
                                 f"{', '.join(sorted(obs.images)) or 'none'}); set image_keys")
         imgs = [np.asarray(obs.images[k]) for k in keys]
-        if self.settings.rotate180:
+        if self.rotate180:
             imgs = [im[::-1, ::-1] for im in imgs]
         return imgs
 
