@@ -89,7 +89,7 @@ def test_protocol_fingerprint_holds_the_asset_digest(monkeypatch):
     other = dataclasses.replace(proto, asset_checksums={**proto.asset_checksums, "calvin/manifest": "0" * 64})
     assert other.fingerprint() != proto.fingerprint()
     manifest = prepare(EvalConfig(suite="calvin", policy="calvin-expert", episodes=1))[4]
-    assert manifest["asset_checksums"]["calvin/manifest"] == proto.asset_checksums["calvin/manifest"]
+    assert manifest.asset_checksums["calvin/manifest"] == proto.asset_checksums["calvin/manifest"]
 
 
 @needs_shared

@@ -73,7 +73,7 @@ def test_changed_label_is_refused_and_the_same_label_resumes(results_dir):
 
 def test_udvla_without_checkpoint_is_labelled_random_tiny(results_dir, capsys):
     _, _, episodes, _, manifest, run_dir = prepare(EvalConfig(suite=TOY, policy="udvla", results_dir=str(results_dir)))
-    assert manifest["label"] == "udvla-random-tiny"
+    assert manifest.label == "udvla-random-tiny"
     assert "tiny random model" in capsys.readouterr().err
     store = RunStore.open(run_dir, manifest)
     store.append(EpisodeResult(episodes[0].episode_id, 0, episodes[0].task, False))
@@ -83,7 +83,7 @@ def test_udvla_without_checkpoint_is_labelled_random_tiny(results_dir, capsys):
     assert any("not the paper's UD-VLA" in n for n in tables[0].notes)
     # resuming the same command keeps the automatic label; a checkpoint is the real model
     assert prepare(EvalConfig(suite=TOY, policy="udvla", policy_options={"checkpoint": "/x"},
-                              results_dir=str(results_dir)))[4].get("label") is None
+                              results_dir=str(results_dir)))[4].label is None
     _, _, _, _, again, _ = prepare(EvalConfig(suite=TOY, policy="udvla", results_dir=str(results_dir)))
     RunStore.open(run_dir, again).close()
     assert manifest_of(run_dir)["label"] == "udvla-random-tiny"

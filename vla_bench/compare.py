@@ -30,6 +30,7 @@ from vla_bench.metrics import (  # noqa: F401  (the tests live beside wilson; co
     paired_bootstrap, paired_t, wilson,
 )
 from vla_bench.report import Run, json_safe, layout_of, load_runs, output_folder, run_info
+from vla_bench.store import Manifest
 from vla_bench.types import EpisodeResult, VlaBenchError
 
 COMPARE_SCHEMA_VERSION = 1
@@ -79,8 +80,8 @@ class Comparison:
         return json_safe({
             "schema_version": COMPARE_SCHEMA_VERSION, "kind": "compare",
             "a": {**ra, "name_in_report": self.names[0]}, "b": {**rb, "name_in_report": self.names[1]},
-            "suite": self.a.suite, "split": self.a.manifest.get("split"),
-            "protocol_fingerprint": self.a.manifest.get("protocol_fingerprint"),
+            "suite": self.a.suite, "split": self.a.manifest.split,
+            "protocol_fingerprint": self.a.manifest.protocol_fingerprint,
             "episodes_compared": len(self.shared), "episodes_only_a": self.only_a, "episodes_only_b": self.only_b,
             "errors_in_compared": errs, "success": self.success, "chain": self.chain, "per_task": self.per_task,
             "outcomes": self.outcomes,
@@ -88,8 +89,8 @@ class Comparison:
         })
 
 
-def _protocol_diff(a: dict, b: dict) -> list[str]:
-    pa, pb = a.get("protocol") or {}, b.get("protocol") or {}
+def _protocol_diff(a: Manifest, b: Manifest) -> list[str]:
+    pa, pb = a.protocol, b.protocol
     keys = sorted(k for k in set(pa) | set(pb) if pa.get(k) != pb.get(k))
     out = []
     for k in keys[:8]:
@@ -103,15 +104,15 @@ def check_comparable(a: Run, b: Run) -> None:
     if a.suite != b.suite:
         raise VlaBenchError(f"refusing to compare runs of different suites: {a.path} is {a.suite}, "
                             f"{b.path} is {b.suite}")
-    fa, fb = a.manifest.get("protocol_fingerprint"), b.manifest.get("protocol_fingerprint")
+    fa, fb = a.manifest.protocol_fingerprint, b.manifest.protocol_fingerprint
     if not fa or not fb:
         missing = a.path if not fa else b.path
         raise VlaBenchError(f"refusing to compare: {missing} records no protocol fingerprint")
     if fa != fb:
-        lines = [f"  A {a.path}: fingerprint {fa}, split {a.manifest.get('split')}, deviations: "
-                 f"{'; '.join(a.manifest.get('deviations') or []) or 'none'}",
-                 f"  B {b.path}: fingerprint {fb}, split {b.manifest.get('split')}, deviations: "
-                 f"{'; '.join(b.manifest.get('deviations') or []) or 'none'}"]
+        lines = [f"  A {a.path}: fingerprint {fa}, split {a.manifest.split}, deviations: "
+                 f"{'; '.join(a.manifest.deviations) or 'none'}",
+                 f"  B {b.path}: fingerprint {fb}, split {b.manifest.split}, deviations: "
+                 f"{'; '.join(b.manifest.deviations) or 'none'}"]
         diff = _protocol_diff(a.manifest, b.manifest)
         if diff:
             lines.append("  protocol differences: " + "; ".join(diff))
@@ -123,7 +124,7 @@ def run_chain_length(run: Run) -> int:
     """The suite layout's chain length, or the shorter one the run's protocol records (a suite option that cuts
     every chain, e.g. CALVIN's ``chain_length=1``: its Avg. Len. is out of that)."""
     full = layout_of(run).chain_length
-    own = ((run.manifest.get("protocol") or {}).get("constants") or {}).get("chain_length")
+    own = (run.manifest.protocol.get("constants") or {}).get("chain_length")
     return int(own) if isinstance(own, int) and not isinstance(own, bool) and 1 <= own < full else full
 
 
@@ -214,16 +215,16 @@ def task_rows(c: Comparison) -> list[dict[str, Any]]:
 
 def notes(c: Comparison) -> list[str]:
     la, lb = c.names
-    out = [f"{la} ({c.a.path}), {lb} ({c.b.path}); suite {c.a.suite}, split {c.a.manifest.get('split')}, "
-           f"protocol fingerprint {c.a.manifest.get('protocol_fingerprint')}.",
+    out = [f"{la} ({c.a.path}), {lb} ({c.b.path}); suite {c.a.suite}, split {c.a.manifest.split}, "
+           f"protocol fingerprint {c.a.manifest.protocol_fingerprint}.",
            f"{len(c.shared)} episodes finished by both runs are compared pairwise"
            + (f"; left out: {c.only_a} only in A, {c.only_b} only in B." if c.only_a or c.only_b else ".")]
     ea = sum(x.error is not None for x, _ in c.shared)
     eb = sum(y.error is not None for _, y in c.shared)
     if ea or eb:
         out.append(f"Errored episodes count as failures: {ea} in A, {eb} in B among the compared ones.")
-    devs = c.a.manifest.get("deviations") or []
-    devs_b = c.b.manifest.get("deviations") or []
+    devs = c.a.manifest.deviations
+    devs_b = c.b.manifest.deviations
     if devs and devs == devs_b:
         out.append("Both runs deviate from the official protocol in the same way: " + "; ".join(devs))
     else:  # the same protocol, but a run's own deviation (e.g. episodes in its training data)
@@ -320,7 +321,7 @@ ROBUSTNESS_SCHEMA_VERSION = 1
 
 
 def _init_digest(run: Run, task: str) -> str | None:
-    digests = ((run.manifest.get("protocol") or {}).get("constants") or {}).get("init_state_digests") or {}
+    digests = (run.manifest.protocol.get("constants") or {}).get("init_state_digests") or {}
     return digests.get(task)
 
 
@@ -332,7 +333,7 @@ def episode_pairs(base: Run, other: Run) -> list[tuple[EpisodeResult, EpisodeRes
     both protocols declare the same init-state digest for that task (``constants["init_state_digests"]``,
     ``{task: digest}``); a suite that declares none gets unpaired statistics."""
     ra = {e.episode_id: e for e in base.results}
-    same = base.manifest.get("protocol_fingerprint") == other.manifest.get("protocol_fingerprint")
+    same = base.manifest.protocol_fingerprint == other.manifest.protocol_fingerprint
     out = []
     for e in sorted(other.results, key=lambda x: x.index):
         a = ra.get(e.episode_id)
@@ -346,7 +347,7 @@ def episode_pairs(base: Run, other: Run) -> list[tuple[EpisodeResult, EpisodeRes
 
 def _policy_identity(run: Run) -> tuple:
     m = run.manifest
-    return m.get("policy"), json.dumps(m.get("policy_config") or {}, sort_keys=True, default=str)
+    return m.policy, json.dumps(m.policy_config, sort_keys=True, default=str)
 
 
 def check_robustness_runs(base: Run, perturbed: list[Run]) -> None:
@@ -357,12 +358,12 @@ def check_robustness_runs(base: Run, perturbed: list[Run]) -> None:
         if r.suite != base.suite:
             raise VlaBenchError(f"robustness: {r.path} is suite {r.suite}, the base run {base.path} is {base.suite}")
         if _policy_identity(r) != _policy_identity(base):
-            raise VlaBenchError(f"robustness: {r.path} evaluated policy {r.manifest.get('policy')!r} "
-                                f"{r.manifest.get('policy_config')}, the base run {base.path} "
-                                f"{base.manifest.get('policy')!r} {base.manifest.get('policy_config')}; "
+            raise VlaBenchError(f"robustness: {r.path} evaluated policy {r.manifest.policy!r} "
+                                f"{r.manifest.policy_config}, the base run {base.path} "
+                                f"{base.manifest.policy!r} {base.manifest.policy_config}; "
                                 "a robustness table is about one policy")
-        for key, empty in (("suite_options", {}), ("deviations", [])):
-            va, vb = base.manifest.get(key) or empty, r.manifest.get(key) or empty
+        for key in ("suite_options", "deviations"):
+            va, vb = getattr(base.manifest, key), getattr(r.manifest, key)
             if va != vb:
                 raise VlaBenchError(f"robustness: {key} differ (their numbers are not measured the same way): "
                                     f"base {base.path}: {va}; {r.path}: {vb}")
@@ -395,8 +396,8 @@ def robustness_row(base: Run, run: Run) -> dict[str, Any]:
     """Success of a perturbed run and its drop from the base run (base − perturbed; > 0: worse under the
     perturbation): paired over the episodes that start from the same state, else unpaired over all."""
     pairs = episode_pairs(base, run)
-    row: dict[str, Any] = {"path": str(run.path), "split": run.manifest.get("split"), "label": run.label,
-                           "protocol_fingerprint": run.manifest.get("protocol_fingerprint"),
+    row: dict[str, Any] = {"path": str(run.path), "split": run.manifest.split, "label": run.label,
+                           "protocol_fingerprint": run.manifest.protocol_fingerprint,
                            "errors": sum(e.error is not None for e in run.results), **_rate(run.results)}
     if pairs:
         st = paired_success(pairs)  # B = perturbed, A = base: diff = p_pert − p_base
@@ -434,7 +435,7 @@ def robustness_table(base: Run, perturbed: list[Run], reference: bool = True) ->
     """One policy on a base split and its perturbations: base success, each perturbed success and the drop."""
     check_robustness_runs(base, perturbed)
     rows = [robustness_row(base, r) for r in perturbed]
-    splits = [base.manifest.get("split")] + [r["split"] for r in rows]
+    splits = [base.manifest.split] + [r["split"] for r in rows]
     ref, src = _reference_rows(base, splits) if reference else ([], None)
     stats = {**_rate(base.results), "errors": sum(e.error is not None for e in base.results)}
     return Robustness(base, list(perturbed), stats, rows, ref, src)
@@ -451,7 +452,7 @@ def _title(run: Run, split: str | None) -> str:
 
 def robustness_rows(r: Robustness) -> list[dict[str, str]]:
     b = r.base_stats
-    out = [{"Split": f"{r.base.manifest.get('split')} (base)", "Title": _title(r.base, r.base.manifest.get("split")),
+    out = [{"Split": f"{r.base.manifest.split} (base)", "Title": _title(r.base, r.base.manifest.split),
             "N": str(b["n"]), "Success [95% CI]": f"{_pct(b['rate'])} [{_pct(b['ci'][0])}, {_pct(b['ci'][1])}]",
             "Drop (pts)": "–", "Drop 95% CI": "–", "Pairing": "–", "Test": "–"}]
     for x in r.rows:
@@ -470,7 +471,7 @@ def robustness_rows(r: Robustness) -> list[dict[str, str]]:
 
 def robustness_reference_rows(r: Robustness) -> list[dict[str, str]]:
     """The published success per split (rows) and method (columns)."""
-    splits = [r.base.manifest.get("split")] + [x["split"] for x in r.rows]
+    splits = [r.base.manifest.split] + [x["split"] for x in r.rows]
     methods = list(dict.fromkeys(x["method"] for x in r.reference))
     val = {(x["method"], x["split"]): x["success"] for x in r.reference}
     return [{"Split": s, **{m: (_pct(val[(m, s)]) if (m, s) in val else "–") for m in methods}}
@@ -488,7 +489,7 @@ def robustness_notes(r: Robustness) -> list[str]:
     if r.base_stats.get("errors") or errs:
         out.append(f"Errored episodes: base {r.base_stats.get('errors', 0)}"
                    + "".join(f", {s} {n}" for s, n in errs.items()) + ".")
-    devs = r.base.manifest.get("deviations") or []
+    devs = r.base.manifest.deviations
     if devs:
         out.append("All runs deviate from the official protocol in the same way: " + "; ".join(devs))
     if r.reference:
@@ -501,7 +502,7 @@ def robustness_markdown(r: Robustness) -> str:
     import pandas as pd
 
     md = dict(index=False, disable_numparse=True)
-    parts = [f"### Robustness: {r.base.label} on {r.base.manifest.get('split')} and its perturbations\n",
+    parts = [f"### Robustness: {r.base.label} on {r.base.manifest.split} and its perturbations\n",
              pd.DataFrame(robustness_rows(r)).to_markdown(**md), "",
              "\n".join(f"- {n}" for n in robustness_notes(r)), ""]
     ref = robustness_reference_rows(r)

@@ -387,9 +387,8 @@ def poster(path: Path, width: int = 280) -> str | None:
 def episode_specs(run: Run) -> dict[str, Any]:
     """The run's episode specs (instructions) if its suite is installed and lists them cheaply; else {}."""
     try:
-        options = run.manifest.get("suite_options") or {}
-        suite = registry.make_suite(run.manifest.get("suite_ref") or run.suite, **options)
-        return {s.episode_id: s for s in suite.episodes(run.manifest["split"])}
+        suite = registry.make_suite(run.manifest.suite_ref or run.suite, **run.manifest.suite_options)
+        return {s.episode_id: s for s in suite.episodes(run.manifest.split)}
     except Exception:
         return {}
 

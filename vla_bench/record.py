@@ -521,7 +521,7 @@ def record(cfg: RecordConfig) -> dict[str, Any]:
     prepared = prepare(ecfg)
     suite, split, protocol, manifest = prepared.suite, prepared.split, prepared.protocol, prepared.manifest
     evaluate(ecfg, prepared=prepared)
-    source = {"suite": suite.name, "split": split, "suite_options": manifest["suite_options"],
+    source = {"suite": suite.name, "split": split, "suite_options": manifest.suite_options,
               "protocol_fingerprint": protocol.fingerprint(), "policy": cfg.policy, "dataset": str(root.resolve())}
     info = build_dataset(root, float(protocol.control_hz), robot_type=cfg.suite, source=source)
     print(f"record: {info['total_episodes']} episodes, {info['total_frames']} frames, {info['total_tasks']} "

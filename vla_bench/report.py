@@ -21,7 +21,7 @@ from vla_bench.metrics import Rate, chain_metrics, flag_rate, per_task, success_
 from vla_bench.episode import is_lost
 from vla_bench.outcome import outcome_rows
 from vla_bench.fileio import output_folder, write_outputs
-from vla_bench.store import load_run
+from vla_bench.store import Manifest, load_run
 from vla_bench.suite import Column, ReportLayout, default_layout
 from vla_bench.suite import Table as TableLayout
 from vla_bench.types import EpisodeResult, VlaBenchError
@@ -35,20 +35,20 @@ SCHEMA_VERSION = 2  # report.json; docs/report-json.md
 @dataclass
 class Run:
     path: Path
-    manifest: dict[str, Any]
+    manifest: Manifest
     results: list[EpisodeResult]
 
     @property
     def suite(self) -> str:
-        return self.manifest["suite"]
+        return self.manifest.suite
 
     @property
     def label(self) -> str:
-        return self.manifest.get("label") or self.manifest["policy"]
+        return self.manifest.label or self.manifest.policy
 
     @property
     def warnings(self) -> list[str]:
-        return list(self.manifest.get("warnings") or (self.manifest.get("protocol") or {}).get("warnings") or [])
+        return list(self.manifest.warnings or self.manifest.protocol.get("warnings") or [])
 
 
 @dataclass
@@ -73,7 +73,7 @@ def load_runs(paths: list[str | Path]) -> list[Run]:
 
 
 def layout_of(run: Run) -> ReportLayout:
-    cls = registry.suite_class(run.manifest.get("suite_ref") or run.suite)
+    cls = registry.suite_class(run.manifest.suite_ref or run.suite)
     layout = getattr(cls, "report", None) if cls is not None else None  # an uninstalled suite: generic
     return layout if isinstance(layout, ReportLayout) else default_layout(run.suite)
 
@@ -82,13 +82,13 @@ def merge_cells(runs: list[Run]) -> dict[tuple[str, str], list[EpisodeResult]]:
     """Group runs by (label, split); runs sharing a cell (cluster shards) must share the protocol fingerprint."""
     cells: dict[tuple[str, str], list[Run]] = defaultdict(list)
     for r in runs:
-        cells[(r.label, r.manifest["split"])].append(r)
+        cells[(r.label, r.manifest.split)].append(r)
     out = {}
     for k, rs in cells.items():
-        fps = {r.manifest.get("protocol_fingerprint") for r in rs}
+        fps = {r.manifest.protocol_fingerprint for r in rs}
         if len(fps) > 1:
-            detail = ", ".join(f"{r.path} ({r.manifest.get('protocol_fingerprint')}, deviations: "
-                               f"{r.manifest.get('deviations') or 'none'})" for r in rs)
+            detail = ", ".join(f"{r.path} ({r.manifest.protocol_fingerprint}, deviations: "
+                               f"{r.manifest.deviations or 'none'})" for r in rs)
             raise VlaBenchError(
                 f"refusing to merge runs with different protocols into one cell {k}: {detail}. "
                 "Report them separately or give them different labels."
@@ -235,10 +235,10 @@ def _run_notes(runs: list[Run]) -> list[str]:
     for w in dict.fromkeys(w for r in runs for w in r.warnings):
         notes.append(w)
     for r in runs:
-        devs = r.manifest.get("deviations") or []
+        devs = r.manifest.deviations
         if devs:
             notes.append(f"{r.label} ({r.path.name}){DEVIATION_NOTE}" + "; ".join(devs))
-        floor = (r.manifest.get("policy_built") or {}).get("floor")
+        floor = (r.manifest.policy_built or {}).get("floor")
         if floor:  # a policy class's ``floor``: a baseline that shows what a score needs no learning (or eyes) for
             notes.append(f"{r.label} ({r.path.name}) is a floor: {floor}")
         lost = sum(is_lost(e) for e in r.results)
@@ -251,8 +251,8 @@ def _run_notes(runs: list[Run]) -> list[str]:
         stop = stopping.report_note(r.manifest, r.results, f"{r.label} ({r.path.name})")
         if stop:
             notes.append(stop)
-        req = r.manifest.get("episodes_requested")
-        if req is not None and len(r.results) < req and not (r.manifest.get("early_stop") or {}).get("stopped"):
+        req = r.manifest.episodes_requested
+        if req is not None and len(r.results) < req and not (r.manifest.early_stop or {}).get("stopped"):
             notes.append(f"{r.label} ({r.path.name}): incomplete, {len(r.results)} of {req} episodes finished")
     return notes
 
@@ -386,13 +386,13 @@ def run_info(run: Run) -> dict[str, Any]:
     reasons: dict[str, int] = defaultdict(int)
     for err in errors:
         reasons[(err.strip().splitlines() or [""])[0][:200]] += 1
-    sessions = m.get("sessions") or [{}]
-    return {"path": str(run.path), "name": run.path.name, "suite": run.suite, "split": m.get("split"),
-            "label": run.label, "policy": m.get("policy"),
-            "protocol_fingerprint": m.get("protocol_fingerprint"),
-            "protocol_version": (m.get("protocol") or {}).get("version"),
-            "deviations": list(m.get("deviations") or []), "warnings": run.warnings,
-            "episodes": len(run.results), "episodes_requested": m.get("episodes_requested"),
+    sessions = m.sessions or [{}]
+    return {"path": str(run.path), "name": run.path.name, "suite": run.suite, "split": m.split,
+            "label": run.label, "policy": m.policy,
+            "protocol_fingerprint": m.protocol_fingerprint,
+            "protocol_version": m.protocol.get("version"),
+            "deviations": list(m.deviations), "warnings": run.warnings,
+            "episodes": len(run.results), "episodes_requested": m.episodes_requested,
             "successes": sum(bool(e.success) for e in run.results), "errors": len(errors),
             "error_reasons": dict(sorted(reasons.items(), key=lambda kv: -kv[1])),
             "videos": sum(e.video is not None for e in run.results),

@@ -17,6 +17,7 @@ from typing import Any, Iterable
 from vla_bench import registry, stopping
 from vla_bench.backends import Backend, make_backend
 from vla_bench.episode import INFRA_ERRORS, Job, retryable
+from vla_bench.store import Manifest
 from vla_bench.suite import check_split
 from vla_bench.types import EpisodeResult, EpisodeSpec, ErrorKind, VlaBenchError
 
@@ -271,7 +272,7 @@ class Prepared(NamedTuple):
     split: str
     episodes: list[EpisodeSpec]
     protocol: Any
-    manifest: dict[str, Any]
+    manifest: Manifest
     run_dir: Path
 
 
@@ -305,9 +306,9 @@ def prepare(cfg: EvalConfig) -> Prepared:
     if trained is not None and trained[0] and not cfg.allow_train_episodes:
         raise VlaBenchError(_overlap_refusal(trained, len(episodes)))
     if auto_warning:
-        manifest["warnings"] = list(manifest.get("warnings", [])) + [auto_warning]
+        manifest.warnings = [*manifest.warnings, auto_warning]
         if not cfg.label:
-            manifest["label_auto"] = True
+            manifest.label_auto = True
     name = check_run_name(cfg.run_name) if cfg.run_name is not None else _slug(f"{suite.name}-{split}-{cfg.policy}")
     return Prepared(suite, split, episodes, protocol, manifest, Path(cfg.results_dir) / name)
 
@@ -391,7 +392,7 @@ def _overlap_refusal(trained: tuple[int, list[str], dict[str, Any]], total: int)
 def _record_training_overlap(store, cfg: EvalConfig, suite, split: str, episodes: list[EpisodeSpec]) -> None:
     """An allowed overlap is a deviation of the run: how many of its episodes (this session's selection and
     those it already holds) were in the training data."""
-    devs = [d for d in store.manifest.get("deviations", []) if not d.startswith(TRAIN_OVERLAP)]
+    devs = [d for d in store.manifest.deviations if not d.startswith(TRAIN_OVERLAP)]
     covered = {e.episode_id: e for e in episodes}
     held = {r.episode_id for r in store.records()} - set(covered)
     if held:
@@ -400,8 +401,8 @@ def _record_training_overlap(store, cfg: EvalConfig, suite, split: str, episodes
     if trained is not None and trained[0]:
         devs.append(f"{TRAIN_OVERLAP}{trained[0]} of {len(covered)} evaluated episodes were in the training data "
                     f"of the policy, {_training_source(trained[2])} (--allow-train-episodes)")
-    if devs != store.manifest.get("deviations", []):
-        store.manifest["deviations"] = devs
+    if devs != store.manifest.deviations:
+        store.manifest.deviations = devs
         store._write_manifest()
 
 
@@ -428,7 +429,7 @@ def _record_coverage(store, suite, split: str, episodes: list[EpisodeSpec]) -> N
     and, when the selections differ, a note for the report naming them."""
     from vla_bench.store import COVERAGE_NOTE
 
-    selections = [s for s in store.manifest.get("selections") or [] if isinstance(s, dict)]
+    selections = store.manifest.selections
     ids = {e.episode_id for e in episodes}
     groups: dict[str, list] = {}
     for sel in selections:

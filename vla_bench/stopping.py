@@ -31,6 +31,7 @@ from typing import Any, Iterable
 
 import numpy as np
 
+from vla_bench.store import Manifest
 from vla_bench.types import VlaBenchError
 
 ALPHA = 0.05
@@ -234,17 +235,17 @@ def start(store, rules: Iterable[str], episodes: list, done: dict[str, Any]) -> 
 def finish(store, monitor: Monitor | None) -> None:
     """Record the session's stop in the manifest (``early_stop``; a deviation when it stopped before the
     selection's end). A session without --stop-when clears an earlier session's record: its episodes count."""
-    devs = [d for d in store.manifest.get("deviations", []) if not d.startswith(DEVIATION_PREFIX)]
+    devs = [d for d in store.manifest.deviations if not d.startswith(DEVIATION_PREFIX)]
     if monitor is None:
-        if "early_stop" not in store.manifest:
+        if store.manifest.early_stop is None:
             return
-        store.manifest.pop("early_stop")
+        store.manifest.early_stop = None
     else:
         rec = monitor.record()
-        store.manifest["early_stop"] = rec
+        store.manifest.early_stop = rec
         if rec["stopped"] and rec["covered"] < rec["selected"]:
             devs.append(deviation_text(rec))
-    store.manifest["deviations"] = devs
+    store.manifest.deviations = devs
     store._write_manifest()
 
 
@@ -253,19 +254,19 @@ def deviation_text(rec: dict[str, Any]) -> str:
             f"{rec['selected']} selected episodes in the official order count (through {rec.get('last_episode')})")
 
 
-def counted(manifest: dict[str, Any], results: list) -> list:
+def counted(manifest: Manifest, results: list) -> list:
     """The results a report counts: for a run stopped early, only the episodes of the stopped prefix."""
-    rec = manifest.get("early_stop")
+    rec = manifest.early_stop
     if not isinstance(rec, dict) or not rec.get("stopped") or not isinstance(rec.get("episode_ids"), list):
         return results
     keep = set(rec["episode_ids"])
     return [r for r in results if r.episode_id in keep]
 
 
-def summary(manifest: dict[str, Any], results: list) -> dict[str, Any] | None:
+def summary(manifest: Manifest, results: list) -> dict[str, Any] | None:
     """``early_stop`` of a run in report.json: the rule, whether and where it stopped, and the confidence
     sequence over the counted episodes (None for a run not watched by --stop-when)."""
-    rec = manifest.get("early_stop")
+    rec = manifest.early_stop
     if not isinstance(rec, dict):
         return None
     ordered = sorted(counted(manifest, results), key=lambda r: r.index)
@@ -276,10 +277,10 @@ def summary(manifest: dict[str, Any], results: list) -> dict[str, Any] | None:
             "interval": METHOD}
 
 
-def report_note(manifest: dict[str, Any], results: list, name: str) -> str | None:
+def report_note(manifest: Manifest, results: list, name: str) -> str | None:
     """The line printed under the report's tables for a run watched by --stop-when: the rule, where it
     stopped, and the confidence-sequence interval (recomputed from the counted results)."""
-    rec = manifest.get("early_stop")
+    rec = manifest.early_stop
     if not isinstance(rec, dict):
         return None
     ordered = sorted(counted(manifest, results), key=lambda r: r.index)

@@ -2,7 +2,8 @@
 
 Layout of ``results/<run-name>/``:
   manifest.json    what was run (suite, split, options, policy and its config, protocol fingerprint,
-                   harness version and git commit, package versions, asset checksums); written atomically
+                   harness version and git commit, package versions, asset checksums); written atomically;
+                   read and written as a ``Manifest`` (``read_manifest``)
   episodes.jsonl   one JSON line per finished episode attempt, appended and fsynced before the next one
   videos/          optional per-episode mp4
 
@@ -29,7 +30,7 @@ import os
 import platform
 import subprocess
 import sys
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, fields
 from pathlib import Path
 from typing import Any
 
@@ -75,25 +76,82 @@ def package_versions(names: tuple[str, ...] = (), missing: str | None = None) ->
     return out
 
 
+@dataclass(kw_only=True)
+class Manifest:
+    """A run's ``manifest.json``, one field per key (``to_dict`` gives the file's keys and values). A field
+    that is None is not in the file; keys this version does not know are kept in ``extra``."""
+
+    suite: str
+    suite_ref: str | None = None
+    split: str
+    suite_options: dict[str, Any] = field(default_factory=dict)
+    policy: str
+    policy_config: dict[str, Any] = field(default_factory=dict)
+    protocol: dict[str, Any] = field(default_factory=dict)
+    protocol_fingerprint: str | None = None
+    deviations: list[str] = field(default_factory=list)
+    warnings: list[str] = field(default_factory=list)
+    asset_checksums: dict[str, str] = field(default_factory=dict)
+    seeds: dict[str, Any] = field(default_factory=dict)
+    episodes_requested: int | None = None
+    selection: dict[str, Any] | None = None
+    selections: list[dict[str, Any]] = field(default_factory=list)  # one per session (its selection)
+    packages: dict[str, str] = field(default_factory=dict)
+    sessions: list[dict[str, Any]] = field(default_factory=list)
+    label: str | None = None
+    label_auto: bool | None = None  # True: the harness chose the label (``runner.auto_label``)
+    policy_built: dict[str, Any] | None = None  # the policy as a worker built it (``RunStore.record_policy``)
+    early_stop: dict[str, Any] | None = None  # --stop-when's record (``stopping.finish``)
+    extra: dict[str, Any] = field(default_factory=dict)
+
+    def to_dict(self) -> dict[str, Any]:
+        out = {f.name: getattr(self, f.name) for f in fields(self)
+               if f.name != "extra" and getattr(self, f.name) is not None}
+        return {**out, **{k: v for k, v in self.extra.items() if k not in out}}
+
+    @classmethod
+    def from_dict(cls, d: dict[str, Any], path: Path | str | None = None) -> "Manifest":
+        """A manifest read from ``d``; VlaBenchError naming ``path`` and the field when a field is missing or
+        of the wrong type. Fields older manifests lack get their defaults."""
+        if not isinstance(d, dict):
+            raise _damaged(path, f"it holds a JSON {_json_type(d)}, not an object")
+        for key in _REQUIRED:
+            if key not in d:
+                raise _damaged(path, f"manifest has no {key!r} (written by a different vla-bench version?)")
+        for key, types in _MANIFEST_TYPES.items():
+            if key in d and not _typed(d[key], types):
+                raise _damaged(path, f"field {key!r} must be a {' or '.join(_TYPE_NAMES[t] for t in types)}, "
+                                     f"got {_short(d[key])}")
+        for key in ("deviations", "warnings"):
+            if not all(isinstance(x, str) for x in d.get(key, [])):
+                raise _damaged(path, f"field {key!r} must be a list of strings")
+        for key in ("sessions", "selections"):
+            if not all(isinstance(x, dict) for x in d.get(key, [])):
+                raise _damaged(path, f"field {key!r} must be a list of objects")
+        if not isinstance(d.get("protocol", {}).get("warnings", []), list):
+            raise _damaged(path, "field 'protocol.warnings' must be a list")
+        known = {f.name for f in fields(cls)} - {"extra"}
+        values = {k: v for k, v in d.items() if k in known and v is not None}
+        return cls(**values, extra={k: v for k, v in d.items() if k not in known})
+
+
 def build_manifest(suite, suite_ref: str, split: str, protocol, policy: str, policy_options: dict[str, Any],
                    episodes: list, selection: dict[str, Any], label: str | None = None,
-                   secrets: frozenset[str] | tuple[str, ...] = SECRET_OPTIONS) -> dict[str, Any]:
+                   secrets: frozenset[str] | tuple[str, ...] = SECRET_OPTIONS) -> Manifest:
     """What a run records about itself before any episode runs (no simulator needed). ``secrets``: the
     policy's secret option names (``types.secret_names``), recorded as ``<set>`` and masked in the command line."""
-    manifest = {
-        "suite": suite.name, "suite_ref": suite_ref, "split": split, "suite_options": suite.options(),
-        "policy": policy, "policy_config": {"name": policy, "options": redact(policy_options, secrets)},
-        "protocol": protocol.to_dict(), "protocol_fingerprint": protocol.fingerprint(),
-        "deviations": list(protocol.deviations), "warnings": list(protocol.warnings),
-        "asset_checksums": dict(protocol.asset_checksums),
-        "seeds": {e.episode_id: e.seed for e in episodes[:2000]},
-        "episodes_requested": len(episodes), "selection": selection,
-        "selections": [{**selection, "session": 1, "episodes_selected": len(episodes)}],
-        "packages": package_versions(tuple(suite.packages)), "sessions": [session_info(secrets)],
-    }
-    if label:
-        manifest["label"] = label
-    return manifest
+    return Manifest(
+        suite=suite.name, suite_ref=suite_ref, split=split, suite_options=suite.options(),
+        policy=policy, policy_config={"name": policy, "options": redact(policy_options, secrets)},
+        protocol=protocol.to_dict(), protocol_fingerprint=protocol.fingerprint(),
+        deviations=list(protocol.deviations), warnings=list(protocol.warnings),
+        asset_checksums=dict(protocol.asset_checksums),
+        seeds={e.episode_id: e.seed for e in episodes[:2000]},
+        episodes_requested=len(episodes), selection=selection,
+        selections=[{**selection, "session": 1, "episodes_selected": len(episodes)}],
+        packages=package_versions(tuple(suite.packages)), sessions=[session_info(secrets)],
+        label=label or None,
+    )
 
 
 def _write_atomic(path: Path, text: str) -> None:
@@ -224,16 +282,18 @@ def final_results(records: list[EpisodeResult]) -> list[EpisodeResult]:
 @dataclass
 class RunStore:
     root: Path
-    manifest: dict[str, Any]
+    manifest: Manifest
 
     @property
     def episodes_path(self) -> Path:
         return self.root / EPISODES
 
     @classmethod
-    def open(cls, root: Path, manifest: dict[str, Any]) -> "RunStore":
+    def open(cls, root: Path, manifest: Manifest | dict[str, Any]) -> "RunStore":
         """Create the run directory, or reopen it for resuming after checking the config matches."""
         root = Path(root)
+        if isinstance(manifest, dict):
+            manifest = Manifest.from_dict(manifest)
         _make_run_dir(root)
         store = cls(root, manifest)
         store._lock()
@@ -258,59 +318,59 @@ class RunStore:
         if not mpath.exists():
             return
         old = read_manifest(mpath)
-        diffs = [k for k in CONFIG_KEYS if old.get(k) != manifest.get(k)]
+        diffs = [k for k in CONFIG_KEYS if getattr(old, k) != getattr(manifest, k)]
         if diffs:
-            lines = [f"  {k}: stored {old.get(k)!r}, now {manifest.get(k)!r}" for k in diffs]
+            lines = [f"  {k}: stored {getattr(old, k)!r}, now {getattr(manifest, k)!r}" for k in diffs]
             raise VlaBenchError(
                 f"refusing to resume {root}: it was started with a different configuration:\n"
                 + "\n".join(lines)
                 + "\nUse another --run-name (or delete the directory) to start a new run."
             )
-        new_label = manifest.get("label")
-        if manifest.get("label_auto"):  # the harness's own label (e.g. udvla-random-tiny) never overrides one
+        new_label = manifest.label
+        if manifest.label_auto:  # the harness's own label (e.g. udvla-random-tiny) never overrides one
             new_label = None
-            if not old.get("label"):
-                old = {**old, "label": manifest["label"], "label_auto": True}
-        if new_label is not None and new_label != old.get("label"):
-            was = f"--label {old['label']!r}" if old.get("label") else "no --label (its rows are named by the policy)"
+            if not old.label:
+                old.label, old.label_auto = manifest.label, True
+        if new_label is not None and new_label != old.label:
+            was = f"--label {old.label!r}" if old.label else "no --label (its rows are named by the policy)"
             raise VlaBenchError(
                 f"refusing to resume {root} with --label {new_label!r}: it was made with {was}, and a run has "
                 "one label for all its episodes. Resume without --label (or with the same one), or use another "
                 "--run-name for a run under the new label."
             )
-        sessions = old.get("sessions", []) + manifest.get("sessions", [])
-        selections = list(old.get("selections") or [])
-        if not selections and isinstance(old.get("selection"), dict):  # a run made before selections were kept
-            selections = [{**old["selection"], "session": 1, "episodes_selected": old.get("episodes_requested")}]
-        for sel in manifest.get("selections", []):
+        sessions = old.sessions + manifest.sessions
+        selections = list(old.selections)
+        if not selections and old.selection is not None:  # a run made before selections were kept
+            selections = [{**old.selection, "session": 1, "episodes_selected": old.episodes_requested}]
+        for sel in manifest.selections:
             selections.append({**sel, "session": len(sessions)})
-        merged = {**old, "sessions": sessions, "selections": selections}
-        if "selection" in manifest:
-            merged["selection"] = manifest["selection"]
-        if isinstance(old.get("seeds"), dict) and isinstance(manifest.get("seeds"), dict):
-            seeds = dict(old["seeds"])
-            for k, v in manifest["seeds"].items():
-                if len(seeds) >= 2000:
-                    break
-                seeds.setdefault(k, v)
-            merged["seeds"] = seeds
-        for key in ("episodes_requested", "warnings", "label"):
-            if key in manifest and key not in old:
-                merged[key] = manifest[key]
-        self.manifest = merged
+        old.sessions, old.selections = sessions, selections
+        if manifest.selection is not None:
+            old.selection = manifest.selection
+        seeds = dict(old.seeds)
+        for k, v in manifest.seeds.items():
+            if len(seeds) >= 2000:
+                break
+            seeds.setdefault(k, v)
+        old.seeds = seeds
+        if old.episodes_requested is None:
+            old.episodes_requested = manifest.episodes_requested
+        if not old.warnings:
+            old.warnings = list(manifest.warnings)
+        self.manifest = old
 
     def set_coverage(self, covered: int, note: str | None) -> None:
         """What the run's episodes cover after this session's selection: ``episodes_requested`` and the note
         the report prints when sessions selected different episodes (``note`` None: no note)."""
-        self.manifest["episodes_requested"] = covered
-        warnings = [w for w in self.manifest.get("warnings", []) if not w.startswith(COVERAGE_NOTE)]
+        self.manifest.episodes_requested = covered
+        warnings = [w for w in self.manifest.warnings if not w.startswith(COVERAGE_NOTE)]
         if note:
             warnings.append(note)
-        self.manifest["warnings"] = warnings
+        self.manifest.warnings = warnings
         self._write_manifest()
 
     def add_warning(self, text: str) -> None:
-        warnings = self.manifest.setdefault("warnings", [])
+        warnings = self.manifest.warnings
         if text not in warnings:
             warnings.append(text)
             self._write_manifest()
@@ -351,7 +411,7 @@ class RunStore:
         if not scan.bad and not scan.torn:
             return
         now = datetime.datetime.now().isoformat(timespec="seconds")
-        session = len(self.manifest.get("sessions", []))
+        session = len(self.manifest.sessions)
         entries = [(b.line, b.reason, b.raw) for b in scan.bad]
         if scan.torn:
             entries.append((len(scan.good) + len(scan.bad) + 1, "incomplete last line (a write cut by a crash)",
@@ -375,19 +435,19 @@ class RunStore:
                   "recorded runs again)", file=sys.stderr)
 
     def _write_manifest(self) -> None:
-        _write_atomic(self.root / MANIFEST, json.dumps(to_jsonable(self.manifest), indent=2, sort_keys=True))
+        _write_atomic(self.root / MANIFEST, json.dumps(to_jsonable(self.manifest.to_dict()), indent=2, sort_keys=True))
 
     def record_policy(self, built: dict[str, Any]) -> None:
         """Record the policy as a worker built it (options with defaults, cameras, image size). An image
         size the policy asks the env for changes pixels: it becomes a deviation of this run."""
         built = to_jsonable(built)
-        if self.manifest.get("policy_built") == built:
+        if self.manifest.policy_built == built:
             return
-        self.manifest["policy_built"] = built
+        self.manifest.policy_built = built
         size = built.get("image_size")
         if size is not None:
             dev = f"image_size={size}: the env resizes the official frames for this policy"
-            devs = self.manifest.setdefault("deviations", [])
+            devs = self.manifest.deviations
             if dev not in devs:
                 devs.append(dev)
         self._write_manifest()
@@ -448,15 +508,17 @@ _MANIFEST_TYPES = {
 _REQUIRED = ("suite", "split", "policy")
 
 
-def _damaged(path: Path, what: str) -> VlaBenchError:
+def _damaged(path: Path | str | None, what: str) -> VlaBenchError:
+    path = Path(path) if path is not None else None
+    episodes = f"the episodes in {path.with_name(EPISODES)}" if path is not None else "the run's episodes"
     return VlaBenchError(
-        f"{path} is damaged: {what}. It records what the run is (suite, split, policy, protocol), so the run "
-        f"cannot be resumed or reported without it. Fix: restore it (from a backup, or the copy it came from); "
-        f"the episodes in {path.with_name(EPISODES)} are kept. Or start again under another --run-name."
+        f"{path or 'the manifest'} is damaged: {what}. It records what the run is (suite, split, policy, protocol), "
+        f"so the run cannot be resumed or reported without it. Fix: restore it (from a backup, or the copy it came "
+        f"from); {episodes} are kept. Or start again under another --run-name."
     )
 
 
-def read_manifest(path: Path) -> dict[str, Any]:
+def read_manifest(path: Path) -> Manifest:
     """The manifest of a run, checked: a VlaBenchError naming the file and the problem when damaged."""
     path = Path(path)
     try:
@@ -478,30 +540,13 @@ def read_manifest(path: Path) -> dict[str, Any]:
         raise _damaged(path, f"not valid JSON ({where})") from None
     except RecursionError:
         raise _damaged(path, "not valid JSON (nested too deeply)") from None
-    if not isinstance(data, dict):
-        raise _damaged(path, f"it holds a JSON {_json_type(data)}, not an object")
-    for key in _REQUIRED:
-        if key not in data:
-            raise _damaged(path, f"field {key!r} is missing")
-    for key, types in _MANIFEST_TYPES.items():
-        if key in data and not _typed(data[key], types):
-            raise _damaged(path, f"field {key!r} must be a {' or '.join(_TYPE_NAMES[t] for t in types)}, "
-                                 f"got {_short(data[key])}")
-    for key in ("deviations", "warnings"):
-        if not all(isinstance(x, str) for x in data.get(key, [])):
-            raise _damaged(path, f"field {key!r} must be a list of strings")
-    for key in ("sessions", "selections"):
-        if not all(isinstance(x, dict) for x in data.get(key, [])):
-            raise _damaged(path, f"field {key!r} must be a list of objects")
-    if data.get("protocol") is not None and not isinstance(data["protocol"].get("warnings", []), list):
-        raise _damaged(path, "field 'protocol.warnings' must be a list")
-    return data
+    return Manifest.from_dict(data, path)
 
 
 _TYPE_NAMES = {str: "string", dict: "object", list: "list", int: "integer", type(None): "null"}
 
 
-def load_run(root: Path) -> tuple[dict[str, Any], list[EpisodeResult]]:
+def load_run(root: Path) -> tuple[Manifest, list[EpisodeResult]]:
     """A run's manifest and final results, for reports. Damaged files: a VlaBenchError naming file and line."""
     root = Path(root)
     if not root.exists():

@@ -234,7 +234,8 @@ class SubtaskResult:
 
 
 class ErrorKind(StrEnum):
-    """Why an episode did not finish normally (``EpisodeResult.metrics["error_kind"]``; stored as its string)."""
+    """Why an episode did not finish normally: stored as its string in ``EpisodeResult.metrics["error_kind"]``,
+    read as this enum through ``EpisodeResult.error_kind``."""
 
     ACTION = "action"        # the policy returned an action the suite cannot execute: never retried
     EPISODE = "episode"      # the policy or the simulator raised during the episode: retried once

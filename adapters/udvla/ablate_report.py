@@ -33,7 +33,7 @@ def reference_rows(ablation: str) -> dict[str, dict[str, str]]:
 
 
 def _built(run) -> dict[str, Any]:
-    built = run.manifest.get("policy_built") or {}
+    built = run.manifest.policy_built or {}
     return (built.get("options") or {}).get("resolved") or {}
 
 
