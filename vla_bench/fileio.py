@@ -9,6 +9,8 @@
 A failure to write is raised as ``WriteError``, a ``VlaBenchError`` (not an ``OSError``: code that takes an
 OSError for a dead worker pipe must not take a full disk for one) whose one-line message names the file, its
 folder and, for a full disk, the free space left there; ``errno`` and ``filename`` are kept.
+
+``read_json(path, what)`` is the reading side: a JSON object, or a one-line error naming the file and the damage.
 """
 from __future__ import annotations
 
@@ -176,4 +178,31 @@ def write_outputs(folder: Path, files: dict[str, Data], what: str = "report", cl
 
 
 __all__ = ["WriteError", "atomic_write", "append_whole", "write_error", "free_space", "output_folder",
-           "write_outputs", "OUTPUTS"]
+           "write_outputs", "OUTPUTS", "read_json", "file_size"]
+
+
+def file_size(path: Path) -> str:
+    try:
+        return f"{path.stat().st_size} bytes"
+    except OSError:
+        return "unreadable"
+
+
+def read_json(path: Path, what: str = "checkpoint file") -> dict:
+    """A JSON object file as a dict; a VlaBenchError naming the file (``what``) and what is wrong with it."""
+    path = Path(path)
+    if not path.is_file():
+        raise VlaBenchError(f"{what} {path} is missing")
+    try:
+        data = json.loads(path.read_bytes().decode("utf-8"))
+    except UnicodeDecodeError as exc:
+        raise VlaBenchError(f"{what} {path} is damaged: not UTF-8 text (byte {exc.start}; {file_size(path)})") from None
+    except ValueError as exc:
+        where = f"line {exc.lineno}, column {exc.colno}: {exc.msg}" if hasattr(exc, "lineno") else str(exc)
+        raise VlaBenchError(f"{what} {path} is damaged: not valid JSON ({where}; {file_size(path)}: truncated or "
+                            "overwritten?). Copy it again.") from None
+    except OSError as exc:
+        raise VlaBenchError(f"cannot read {what} {path}: {exc.strerror or exc}") from None
+    if not isinstance(data, dict):
+        raise VlaBenchError(f"{what} {path} is damaged: a JSON {type(data).__name__}, not an object")
+    return data

@@ -11,6 +11,8 @@ import torch
 
 from vla_bench.adapters.udvla.backbone import Backbone, build_lm, text_config
 from vla_bench.adapters.udvla.layout import CODE_OFFSET, TokenLayout
+from vla_bench.fileio import file_size as _size
+from vla_bench.fileio import read_json
 from vla_bench.types import VlaBenchError
 
 # config.json token-id field -> layout attribute (spec 7.1 "token ids").
@@ -19,33 +21,6 @@ _ID_FIELDS = {"pad_token_id": "PAD", "bos_token_id": "BOS", "eos_token_id": "EOS
               "boa_token_id": "BOA"}
 _SHAPE_FIELDS = ("hidden_size", "intermediate_size", "num_hidden_layers", "num_attention_heads",
                  "num_key_value_heads", "max_position_embeddings", "rms_norm_eps")
-
-
-def _size(path: Path) -> str:
-    try:
-        return f"{path.stat().st_size} bytes"
-    except OSError:
-        return "unreadable"
-
-
-def read_json(path: Path, what: str = "checkpoint file") -> dict:
-    """A checkpoint's JSON file as a dict; a VlaBenchError naming the file and what is wrong with it."""
-    path = Path(path)
-    if not path.is_file():
-        raise VlaBenchError(f"{what} {path} is missing")
-    try:
-        data = json.loads(path.read_bytes().decode("utf-8"))
-    except UnicodeDecodeError as exc:
-        raise VlaBenchError(f"{what} {path} is damaged: not UTF-8 text (byte {exc.start}; {_size(path)})") from None
-    except ValueError as exc:
-        where = f"line {exc.lineno}, column {exc.colno}: {exc.msg}" if hasattr(exc, "lineno") else str(exc)
-        raise VlaBenchError(f"{what} {path} is damaged: not valid JSON ({where}; {_size(path)}: truncated or "
-                            "overwritten?). Copy the checkpoint again.") from None
-    except OSError as exc:
-        raise VlaBenchError(f"cannot read {what} {path}: {exc.strerror or exc}") from None
-    if not isinstance(data, dict):
-        raise VlaBenchError(f"{what} {path} is damaged: a JSON {type(data).__name__}, not an object")
-    return data
 
 
 def read_safetensors(path: Path, what: str = "weights file") -> dict[str, torch.Tensor]:

@@ -14,6 +14,7 @@ from pathlib import Path
 import numpy as np
 from scipy.fft import dct, idct
 
+from vla_bench.fileio import read_json
 from vla_bench.types import VlaBenchError
 
 REPLACEMENT_CHAR = 0xFFFD
@@ -179,8 +180,6 @@ class FastTokenizer:
         for p in (cfg_path, tok_path):
             if not p.exists():
                 raise VlaBenchError(f"FAST tokenizer folder {folder} has no {p.name}")
-        from vla_bench.adapters.udvla.checkpoint import read_json
-
         cfg = read_json(cfg_path, "FAST tokenizer file")
         clean = False  # transformers' default when tokenizer_config.json does not say
         if (folder / "tokenizer_config.json").exists():
