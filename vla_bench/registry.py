@@ -37,6 +37,7 @@ _BUILTIN_POLICIES: dict[str, str] = {
     "simpler-expert": "vla_bench.suites.simpler.expert:SimplerExpertPolicy",
     "udvla": "vla_bench.adapters.udvla.policy:UDVLAPolicy",
     "remote": "vla_bench.adapters.remote.client:RemotePolicy",
+    "lerobot": "vla_bench.adapters.lerobot.policy:LeRobotPolicy",
 }
 # `vla-bench NAME ...` subcommands that live with the model they serve or train (a ``Command`` each)
 _BUILTIN_COMMANDS: dict[str, str] = {

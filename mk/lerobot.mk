@@ -1,0 +1,30 @@
+# LeRobot loop (issue #28, docs/lerobot.md): a third venv, .venv-lerobot, with LeRobot's own code for
+# tests/lerobot/ and for `--policy lerobot --policy-python .venv-lerobot/bin/python`. Included from the Makefile.
+# LeRobot 0.4.x pins torch<2.11, so it cannot share .venv (torch 2.13). PyPI's only torch<2.11 for Linux x86-64
+# is the CUDA build (about 3 GB with its nvidia-* wheels); it runs on a CPU. Built once (the stamp), then cached.
+LEROBOT_VENV := .venv-lerobot
+LEROBOT_VERSION ?= 0.4.4
+LEROBOT_TORCH ?= torch==2.10.0 torchvision==0.25.0
+# vla-bench's core and remote extra, without torch (as --policy-python needs them; same list as .venv-core)
+LEROBOT_CORE_DEPS_PY := import tomllib; p = tomllib.load(open("pyproject.toml", "rb"))["project"]; \
+	print("\n".join(p["dependencies"] + p["optional-dependencies"]["remote"]))
+
+$(LEROBOT_VENV)/.stamp: pyproject.toml setup.py mk/lerobot.mk
+	@command -v $(PYTHON_BIN) >/dev/null || { echo "need $(PYTHON_BIN) (Python 3.11)"; exit 1; }
+	rm -rf $(LEROBOT_VENV) && $(PYTHON_BIN) -m venv $(LEROBOT_VENV)
+	$(LEROBOT_VENV)/bin/pip install -q --upgrade pip
+	@# one resolve: LeRobot with its torch pin and our core's dependencies together, so pip picks versions all accept
+	$(PYTHON_BIN) -c '$(LEROBOT_CORE_DEPS_PY)' | xargs -d '\n' $(LEROBOT_VENV)/bin/pip install -q \
+		lerobot==$(LEROBOT_VERSION) $(LEROBOT_TORCH)
+	PYTHONWARNINGS="ignore:Editable installation" $(LEROBOT_VENV)/bin/pip install -q -e . --no-deps
+	$(LEROBOT_VENV)/bin/python -c 'import lerobot, torch, vla_bench; print("lerobot", lerobot.__version__, "torch", torch.__version__)'
+	@touch $@
+
+.PHONY: install-lerobot test-lerobot
+install-lerobot: $(LEROBOT_VENV)/.stamp
+	@true
+
+# The tests run under .venv (the CALVIN simulator, `vla-bench record` and `eval`) and run LeRobot in .venv-lerobot
+# (LeRobotDataset, lerobot-train, and the policy service through --policy-python .venv-lerobot/bin/python).
+test-lerobot: $(LEROBOT_VENV)/.stamp install-calvin
+	$(PY) -m pytest -q tests/lerobot $(ARGS)
