@@ -276,6 +276,23 @@ ADAPTER_CHECKS = """
     out["no_path"] = err(lambda: LeRobotPolicy(path=ARGS["empty"] + "/nope"))
     out["bad_execution"] = err(lambda: LeRobotPolicy(path=ARGS["ckpt"], execution="open-loop"))
     out["n_action_steps"] = list(LeRobotPolicy(path=ARGS["ckpt"], n_action_steps=4).act_batch([a], [o1])[0].shape)
+    # ACT's temporal ensembling (select_action every step): each session has its own ensembler
+    ens = LeRobotPolicy(path=ARGS["ckpt"], n_action_steps=1, overrides={"temporal_ensemble_coeff": 0.01})
+    frames = [obs(t) for t in range(4)]
+    ea, eb = Session.start(ep, spec), Session.start(ep, spec)
+    ens.reset(ea)
+    alone = [ens.act_batch([ea], [f])[0] for f in frames]
+    ens.reset(ea); ens.reset(eb)
+    mixed = []
+    for f in frames:
+        mixed.append(ens.act_batch([ea], [f])[0])
+        ens.act_batch([eb], [obs(9)])
+    # ... and ensembles: step 1's action averages two predictions, so it is not the new chunk's first action
+    out["ensemble"] = [ens.execution, float(np.abs(np.stack(alone) - np.stack(mixed)).max()),
+                       float(np.abs(alone[1] - chunk.act_batch([a], [frames[1]])[0][0]).max())]
+    out["ensemble_chunk"] = err(lambda: LeRobotPolicy(path=ARGS["ckpt"], execution="chunk", n_action_steps=1,
+                                                      overrides={"temporal_ensemble_coeff": 0.01}))
+    out["bad_override"] = err(lambda: LeRobotPolicy(path=ARGS["ckpt"], overrides={"no_such_field": 1}))
     out["config"] = chunk.config()
     emit(out)
 """
@@ -302,6 +319,10 @@ def test_adapter_maps_observations_and_executes_as_select_action_does(checkpoint
     assert got["no_path"] and "does not exist" in got["no_path"]
     assert got["bad_execution"] and "chunk" in got["bad_execution"]
     assert got["n_action_steps"] == [4, 7]
+    mode, mixed_vs_alone, vs_raw = got["ensemble"]
+    assert mode == "step" and mixed_vs_alone < 1e-5 and vs_raw > 1e-6, got["ensemble"]
+    assert got["ensemble_chunk"] and "execution=step" in got["ensemble_chunk"]
+    assert got["bad_override"] and "no_such_field" in got["bad_override"]
     cfg = got["config"]
     assert cfg["type"] == "act" and cfg["lerobot"] == "0.4.4" and cfg["path"].endswith(
         f"checkpoints/{TRAIN_STEPS:06d}/pretrained_model")  # `last` resolved to the step it names

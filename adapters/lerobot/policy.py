@@ -14,13 +14,15 @@ training saved. Each call maps our ``Observation`` to LeRobot's batch keys from 
 Execution (``execution=``):
 
 * ``chunk`` (the default where it is exact: the policy has ``predict_action_chunk``, one observation step and
-  no temporal ensembling, e.g. ACT, SmolVLA, pi0): ``predict_action_chunk(batch)[:, :n_action_steps]`` for
+  no temporal ensembling: ACT; SmolVLA and pi0 queue the same way, untested here): ``predict_action_chunk(batch)[:, :n_action_steps]`` for
   all sessions of a batch in one forward pass, returned as a chunk that the runner executes open loop. That is
   what ``select_action`` does (it queues that slice and pops one action a step), without rendering the frames
   it would not read.
 * ``step`` (ACT with ``temporal_ensemble_coeff``, Diffusion's observation history, ...): ``select_action`` one
   action a call, on a per-session copy of the policy (shared weights, its own queues).
 
+Options: ``path``, ``device``, ``execution``, ``n_action_steps`` (actions executed per chunk), ``cameras``, and
+``overrides`` (inference-time config fields, e.g. ``{temporal_ensemble_coeff: 0.01}`` with ``n_action_steps=1``).
 ``policy.reset()`` runs at every session reset (an episode; for CALVIN every subtask, as its protocol resets).
 """
 from __future__ import annotations
@@ -96,7 +98,7 @@ class LeRobotPolicy(SessionPolicy):
     image_size = None   # the suite's own size: images are resized here as `vla-bench record` stored them
 
     def __init__(self, path: str, device: str = "cpu", execution: str = "auto", n_action_steps: int | None = None,
-                 cameras: Any = None):
+                 cameras: Any = None, overrides: dict[str, Any] | None = None):
         if execution not in EXECUTIONS:
             raise VlaBenchError(f"lerobot: execution must be one of {', '.join(EXECUTIONS)}, got {execution!r}")
         folder = find_pretrained(path)
@@ -113,6 +115,12 @@ class LeRobotPolicy(SessionPolicy):
                 raise VlaBenchError(f"lerobot: n_action_steps must be an integer in 1..{chunk or 'chunk_size'}, "
                                     f"got {n_action_steps!r}")
             cfg.n_action_steps = n_action_steps
+        if overrides is not None and not isinstance(overrides, dict):
+            raise VlaBenchError(f"lerobot: overrides must map config fields to values, got {overrides!r}")
+        for k, v in (overrides or {}).items():  # inference-time fields, e.g. ACT's temporal_ensemble_coeff
+            if not hasattr(cfg, k):
+                raise VlaBenchError(f"lerobot: the {cfg.type} config has no field {k!r} (see {folder / 'config.json'})")
+            setattr(cfg, k, v)
         self.cfg = cfg
         try:
             self.model = get_policy_class(cfg.type).from_pretrained(folder, config=cfg)
@@ -197,14 +205,11 @@ class LeRobotPolicy(SessionPolicy):
         weights: nn.Module's shallow copy shares parameters and submodules; plain attributes are copied."""
         torch = self.torch
         clone = copy.copy(self.model)
+        shared = {"_parameters", "_buffers", "_modules", "_non_persistent_buffers_set", "config"}
         for k, v in list(vars(self.model).items()):
-            if k.startswith("_") and k in ("_parameters", "_buffers", "_modules", "_non_persistent_buffers_set"):
+            if k in shared or k.endswith("hooks") or isinstance(v, (torch.nn.Module, torch.Tensor)):
                 continue
-            if isinstance(v, (torch.nn.Module, torch.Tensor)) or k == "config":
-                continue
-            if isinstance(v, dict) and k.endswith("hooks"):
-                continue
-            object.__setattr__(clone, k, copy.deepcopy(v))
+            object.__setattr__(clone, k, copy.deepcopy(v))  # e.g. ACT's temporal_ensembler, Diffusion's _queues
         return clone
 
     # ---- observation -> LeRobot batch
