@@ -328,6 +328,51 @@ def test_adapter_maps_observations_and_executes_as_select_action_does(checkpoint
         f"checkpoints/{TRAIN_STEPS:06d}/pretrained_model")  # `last` resolved to the step it names
 
 
+def test_adapter_feeds_the_policy_what_lerobot_train_fed_it(checkpoint, recording, work):
+    """A recorded frame as an Observation (uint8 HWC, the suite's names) becomes the batch LeRobotDataset gave
+    lerobot-train for that frame: same keys, CHW in [0, 1], same state and task; so the same normalised input."""
+    info = json.loads((recording / "meta" / "info.json").read_text())
+    got = run_lerobot("""
+        import numpy as np, torch
+        from lerobot.datasets.lerobot_dataset import LeRobotDataset
+        from vla_bench.adapters.lerobot.policy import LeRobotPolicy
+        from vla_bench.types import Observation
+        ds = LeRobotDataset("local/calvin-rec", root=ARGS["root"], video_backend="pyav")
+        p = LeRobotPolicy(path=ARGS["ckpt"])
+        e, k = 1, 5
+        i = ds.meta.episodes[e]["dataset_from_index"] + k
+        item = ds[i]
+        with np.load(ARGS["staged"]) as z:
+            raw = {key: z[key] for key in z.files}
+        obs = Observation(images={c: raw[f"image:{c}"][k] for c in ("rgb_static", "rgb_gripper")},
+                          proprio=raw["state"][k], instruction=item["task"])
+        mine = p._frame(obs)
+        res = {"keys": sorted(mine), "image_vs_raw": {}, "image_vs_dataset": {}}
+        for c in ("rgb_static", "rgb_gripper"):
+            key = f"observation.images.{c}"
+            want = torch.from_numpy(raw[f"image:{c}"][k]).permute(2, 0, 1).float() / 255
+            res["image_vs_raw"][c] = float((mine[key] - want).abs().max())
+            res["image_vs_dataset"][c] = float((mine[key] - item[key]).abs().mean())
+            # the same frame with its channels swapped (RGB as BGR), to show the comparison can tell
+            res.setdefault("swapped_vs_dataset", {})[c] = float((mine[key].flip(0) - item[key]).abs().mean())
+        res["state"] = float((mine["observation.state"] - item["observation.state"]).abs().max())
+        res["task"] = mine["task"] == item["task"]
+        batch = {k2: item[k2].unsqueeze(0) for k2 in mine if k2 != "task"}
+        batch["task"] = [item["task"]]
+        theirs = p.pre(batch)
+        ours = p._batch([obs])
+        res["normalised_state"] = float((ours["observation.state"] - theirs["observation.state"]).abs().max())
+        emit(res)
+    """, work, root=str(recording), ckpt=str(checkpoint),
+        staged=str(recording / ".record" / "staged" / f"{info['vla_bench']['episode_ids'][1]}.npz"))
+    assert got["keys"] == ["observation.images.rgb_gripper", "observation.images.rgb_static", "observation.state",
+                           "task"]
+    assert max(got["image_vs_raw"].values()) < 1e-6 and max(got["image_vs_dataset"].values()) < 0.05, got
+    for c, d in got["image_vs_dataset"].items():  # h264's loss is well below what a channel swap would give
+        assert got["swapped_vs_dataset"][c] > 2 * d, got
+    assert got["state"] == 0.0 and got["normalised_state"] < 1e-6 and got["task"] is True
+
+
 def test_without_lerobot_the_adapter_says_which_interpreter_to_use(checkpoint):
     try:
         import lerobot  # noqa: F401
