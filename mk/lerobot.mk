@@ -31,5 +31,5 @@ install-lerobot: $(LEROBOT_VENV)/.stamp
 # The tests run under .venv (the CALVIN simulator, `vla-bench record` and `eval`) and run LeRobot in .venv-lerobot
 # (LeRobotDataset, lerobot-train, and the policy service through --policy-python .venv-lerobot/bin/python).
 # CALVIN from .venv: install-calvin, or nothing to do when install-all has built it
-test-lerobot: $(LEROBOT_VENV)/.stamp $(if $(wildcard $(VENV)/.stamp-all),install-all,install-calvin)
-	$(PY) -m pytest -q tests/test_lerobot_loop.py $(ARGS)
+test-lerobot: $(LEROBOT_VENV)/.stamp $(if $(wildcard $(or $(VENV),.venv)/.stamp-all),install-all,install-calvin)
+	$(or $(PY),.venv/bin/python) -m pytest -q tests/test_lerobot_loop.py $(ARGS)
