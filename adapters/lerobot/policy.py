@@ -218,10 +218,11 @@ class LeRobotPolicy(SessionPolicy):
         if cam not in obs.images:
             have = sorted(obs.images)
             wants = ", ".join(f"{k} (camera {self.sources[k]!r})" for k in self.image_keys)
+            free = [c for c in have if c not in self.sources.values()] or have or ["CAMERA"]  # an example only
             raise VlaBenchError(
                 f"lerobot: the policy reads {wants}; the observation has no camera {cam!r} (it has: "
                 f"{', '.join(have) or 'no camera'}): map them with --policy-arg "
-                f"cameras='{{{key.removeprefix(IMAGE_PREFIX)}: {have[0] if have else 'CAMERA'}}}'")
+                f"cameras='{{{key.removeprefix(IMAGE_PREFIX)}: {free[0]}}}'")
         img = np.asarray(obs.images[cam])
         if img.ndim != 3 or img.shape[2] != 3:
             raise VlaBenchError(f"lerobot: camera {cam!r} gives an image of shape {img.shape}, not (H, W, 3)")
