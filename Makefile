@@ -17,11 +17,16 @@ export VLA_BENCH_ASSETS ?= $(abspath ../shared/assets)
 endif
 
 .PRECIOUS: $(VENV)/.stamp-%
-.PHONY: eval test bench bench-decoding report install install-% system clean help train-demo train-demo-record train-demo-train train-demo-eval ablate
+.PHONY: eval test bench bench-decoding report install install-% system clean help train-demo train-demo-record train-demo-train train-demo-eval ablate \
+	train-demo-libero train-demo-libero-record train-demo-libero-train train-demo-libero-val train-demo-libero-eval
 
 help:
 	@echo "make eval [SUITE=calvin|libero|simpler] [POLICY=...] [EPISODES=3] [WORKERS=1] [ARGS='...']"
 	@echo "make test | make bench | make bench-decoding | make report [RUNS='results/...'] (results/report/report.html)"
+	@echo "make train-demo | make train-demo-libero | make ablate (docs/training.md) | make test-lerobot (docs/lerobot.md)"
+
+# the LeRobot loop: .venv-lerobot, make install-lerobot / test-lerobot (docs/lerobot.md)
+include mk/lerobot.mk
 
 $(VENV)/bin/activate:
 	@command -v $(PYTHON_BIN) >/dev/null || { echo "need $(PYTHON_BIN) (Python 3.11)"; exit 1; }
@@ -136,6 +141,59 @@ train-demo-eval: install-all
 		--checkpoint $(TRAIN_DIR)/ckpt --runs $(TRAIN_RUNS) --png $(TRAIN_DIR)/future.png --out $(TRAIN_DIR)/report.json
 
 train-demo: train-demo-record train-demo-train train-demo-eval
+
+# The LIBERO-Goal recipe (docs/training.md): the instruction decides the motion in its one shared scene. Recorded:
+# init states LIBERO_REC of every task; validation (tuning only): LIBERO_VAL; evaluated once: the official trials
+# LIBERO_EVAL (0:10, seed-0 preset), beside the floors on the same episodes. Rendered at LIBERO_RENDER (a listed
+# deviation from 256, printed under every table) in recording and evaluation alike.
+LIBERO_DIR ?= results/udvla-libero
+LIBERO_TASKS ?=
+LIBERO_REC ?= 10:18
+LIBERO_VAL ?= 40:50
+LIBERO_EVAL ?= 0:10
+LIBERO_RENDER ?= 128
+LIBERO_CONFIG ?= docs/train-demo-libero.yaml
+LIBERO_WORKERS ?= 2
+LIBERO_TRAIN_ARGS ?=
+LIBERO_SUITE = --suite libero --split libero_goal --suite-arg image_size=$(LIBERO_RENDER) \
+	$(foreach t,$(LIBERO_TASKS),--task $(t))
+LIBERO_EVAL_COMMON = $(LIBERO_SUITE) --episode-range-per-task $(LIBERO_EVAL) --workers $(LIBERO_WORKERS) \
+	--results-dir $(LIBERO_DIR)/eval --no-report
+LIBERO_FLOORS = random zero constant mean-trajectory blind-udvla
+LIBERO_RUNS = $(LIBERO_DIR)/eval/udvla $(foreach f,$(LIBERO_FLOORS),$(LIBERO_DIR)/eval/$(f))
+LIBERO_UDVLA = --policy-arg checkpoint=$(LIBERO_DIR)/ckpt --policy-arg steps=$(TRAIN_STEPS_DECODE)
+
+train-demo-libero-record: install-all
+	@bash suites/libero/setup_system.sh
+	$(VENV)/bin/vla-bench record $(LIBERO_SUITE) --policy libero-expert --episode-range-per-task $(LIBERO_REC) \
+		--image-size 64 --workers $(LIBERO_WORKERS) --out $(LIBERO_DIR)/data
+
+train-demo-libero-train: install-all
+	$(VENV)/bin/vla-bench train udvla --data $(LIBERO_DIR)/data --out $(LIBERO_DIR)/ckpt --config $(LIBERO_CONFIG) \
+		$(LIBERO_TRAIN_ARGS)
+
+# tuning only: the validation init states, never the evaluated trials
+train-demo-libero-val: install-all
+	@bash suites/libero/setup_system.sh
+	OMP_NUM_THREADS=1 $(VENV)/bin/vla-bench eval $(LIBERO_SUITE) --episode-range-per-task $(LIBERO_VAL) --workers $(LIBERO_WORKERS) \
+		--results-dir $(LIBERO_DIR)/val --no-report --policy udvla --run-name udvla $(LIBERO_UDVLA)
+
+train-demo-libero-eval: install-all
+	@bash suites/libero/setup_system.sh
+	$(VENV)/bin/vla-bench eval $(LIBERO_EVAL_COMMON) --policy random --run-name random
+	$(VENV)/bin/vla-bench eval $(LIBERO_EVAL_COMMON) --policy zero --run-name zero
+	$(VENV)/bin/vla-bench eval $(LIBERO_EVAL_COMMON) --policy constant --policy-arg data=$(LIBERO_DIR)/data \
+		--run-name constant
+	$(VENV)/bin/vla-bench eval $(LIBERO_EVAL_COMMON) --policy mean-trajectory --policy-arg data=$(LIBERO_DIR)/data \
+		--run-name mean-trajectory
+	OMP_NUM_THREADS=1 $(VENV)/bin/vla-bench eval $(LIBERO_EVAL_COMMON) --policy udvla --run-name udvla $(LIBERO_UDVLA)
+	OMP_NUM_THREADS=1 $(VENV)/bin/vla-bench eval $(LIBERO_EVAL_COMMON) --policy blind --policy-arg inner=udvla \
+		$(LIBERO_UDVLA) --run-name blind-udvla --label 'blind(udvla)'
+	$(VENV)/bin/vla-bench report $(LIBERO_RUNS) --format md --out $(LIBERO_DIR)/report
+	@for f in $(LIBERO_FLOORS); do $(VENV)/bin/vla-bench compare $(LIBERO_DIR)/eval/$$f $(LIBERO_DIR)/eval/udvla \
+		--out $(LIBERO_DIR)/compare/$$f > /dev/null || exit 1; done; echo "paired: $(LIBERO_DIR)/compare/*/compare.md"
+
+train-demo-libero: train-demo-libero-record train-demo-libero-train train-demo-libero-eval
 
 clean:
 	rm -rf $(VENV) $(CORE_VENV) *.egg-info .pytest_cache
