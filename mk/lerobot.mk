@@ -9,7 +9,13 @@ LEROBOT_TORCH ?= torch==2.10.0 torchvision==0.25.0
 LEROBOT_CORE_DEPS_PY := import tomllib; p = tomllib.load(open("pyproject.toml", "rb"))["project"]; \
 	print("\n".join(p["dependencies"] + p["optional-dependencies"]["remote"]))
 
-$(LEROBOT_VENV)/.stamp: pyproject.toml setup.py mk/lerobot.mk
+# The stamp holds the spec it was built with: rebuilt when pyproject.toml or setup.py change or the spec does (not on
+# every edit of this file, which also holds the lerobot-demo recipe)
+LEROBOT_SPEC = lerobot==$(LEROBOT_VERSION) $(LEROBOT_TORCH)
+ifneq ($(file < $(LEROBOT_VENV)/.stamp),$(LEROBOT_SPEC))
+.PHONY: $(LEROBOT_VENV)/.stamp
+endif
+$(LEROBOT_VENV)/.stamp: pyproject.toml setup.py
 	@command -v $(PYTHON_BIN) >/dev/null || { echo "need $(PYTHON_BIN) (Python 3.11)"; exit 1; }
 	rm -rf $(LEROBOT_VENV) && $(PYTHON_BIN) -m venv $(LEROBOT_VENV)
 	@echo '*' > $(LEROBOT_VENV)/.gitignore  # git ignores the venv without a .gitignore entry (as venv does from 3.13)
@@ -22,7 +28,7 @@ $(LEROBOT_VENV)/.stamp: pyproject.toml setup.py mk/lerobot.mk
 	$(LEROBOT_VENV)/bin/pip uninstall -q -y torchcodec
 	PYTHONWARNINGS="ignore:Editable installation" $(LEROBOT_VENV)/bin/pip install -q -e . --no-deps
 	$(LEROBOT_VENV)/bin/python -c 'import lerobot, torch, vla_bench; print("lerobot", lerobot.__version__, "torch", torch.__version__)'
-	@touch $@
+	@echo '$(LEROBOT_SPEC)' > $@
 
 .PHONY: install-lerobot test-lerobot
 install-lerobot: $(LEROBOT_VENV)/.stamp
@@ -33,3 +39,76 @@ install-lerobot: $(LEROBOT_VENV)/.stamp
 # CALVIN from .venv: install-calvin, or nothing to do when install-all has built it
 test-lerobot: $(LEROBOT_VENV)/.stamp $(if $(wildcard $(or $(VENV),.venv)/.stamp-all),install-all,install-calvin)
 	$(or $(PY),.venv/bin/python) -m pytest -q tests/test_lerobot_loop.py $(ARGS)
+
+# `make lerobot-demo` (#28 part 4, docs/lerobot.md): the loop as one recipe on the LIBERO-Goal recipe's own data and
+# episodes. Recorded by the harness (train-demo-libero-record: $(LIBERO_DIR)/data, init states LIBERO_REC; it resumes,
+# or finds the recording done), trained with LeRobot's own `lerobot-train` (ACT, CPU) into $(LEROBOT_DIR)/train,
+# evaluated with `--policy lerobot` from .venv-lerobot on the held-out official trials LIBERO_EVAL into
+# $(LIBERO_DIR)/eval/$(LEROBOT_RUN), beside UD-VLA and the floors; then paired comparisons against every one of those
+# runs that exists and one report over them all. Each stage resumes: lerobot-train from checkpoints/last (--resume),
+# eval from its episodes.jsonl, and compare/report are recomputed (seconds).
+# Full size: LeRobot's ACT with a smaller transformer (dim 256, feed-forward 1024; ResNet-18 kept, from scratch: no
+# ImageNet download here), batch 8, chunk 50, 1400 steps: about 60 min on 2 cores (2.6 s/step measured, docs/lerobot.md).
+LEROBOT_DIR ?= results/lerobot-libero
+LEROBOT_RUN ?= act
+LEROBOT_STEPS ?= 1400
+LEROBOT_BATCH ?= 8
+LEROBOT_CHUNK ?= 50
+LEROBOT_ACTION_STEPS ?= $(LEROBOT_CHUNK)
+LEROBOT_SAVE_FREQ ?= 350
+LEROBOT_DATA_WORKERS ?= 1
+LEROBOT_BACKBONE ?= null
+LEROBOT_POLICY_ARGS ?= --policy.dim_model=256 --policy.dim_feedforward=1024
+LEROBOT_TRAIN_ARGS ?=
+LEROBOT_EVAL_ARGS ?=
+LEROBOT_ENV = HF_HUB_OFFLINE=1 WANDB_MODE=disabled TOKENIZERS_PARALLELISM=false
+LEROBOT_TRAIN_DIR = $(abspath $(LEROBOT_DIR))/train
+LEROBOT_LAST = $(LEROBOT_TRAIN_DIR)/checkpoints/last
+LEROBOT_OTHERS = udvla $(LIBERO_FLOORS)
+
+.PHONY: lerobot-demo lerobot-demo-train lerobot-demo-eval lerobot-demo-compare
+# steps, batch, chunk ... only apply to a fresh run; a resumed one keeps its train_config.json, except LEROBOT_STEPS
+# (raise it to train on) and LEROBOT_SAVE_FREQ. A folder without a checkpoint yet (stopped before the first save)
+# starts again.
+lerobot-demo-train: $(LEROBOT_VENV)/.stamp train-demo-libero-record
+	@set -e; state=$(LEROBOT_LAST)/training_state/training_step.json; \
+	if [ -f $$state ]; then step=$$(tr -dc 0-9 < $$state); \
+		if [ $$step -ge $(LEROBOT_STEPS) ]; then echo "lerobot-train: done ($$step steps, $(LEROBOT_LAST))"; exit 0; fi; \
+		echo "lerobot-train: resuming at step $$step of $(LEROBOT_STEPS)"; \
+		set -x; $(LEROBOT_ENV) $(LEROBOT_VENV)/bin/lerobot-train \
+			--config_path=$(LEROBOT_LAST)/pretrained_model/train_config.json --resume=true \
+			--steps=$(LEROBOT_STEPS) --save_freq=$(LEROBOT_SAVE_FREQ); \
+	else rm -rf $(LEROBOT_TRAIN_DIR); mkdir -p $(dir $(LEROBOT_TRAIN_DIR)); set -x; \
+		$(LEROBOT_ENV) $(LEROBOT_VENV)/bin/lerobot-train --dataset.repo_id=local/libero-goal \
+			--dataset.root=$(abspath $(LIBERO_DIR))/data --dataset.video_backend=pyav \
+			--policy.type=act --policy.device=cpu --policy.push_to_hub=false \
+			--policy.pretrained_backbone_weights=$(LEROBOT_BACKBONE) \
+			--policy.chunk_size=$(LEROBOT_CHUNK) --policy.n_action_steps=$(LEROBOT_ACTION_STEPS) $(LEROBOT_POLICY_ARGS) \
+			--steps=$(LEROBOT_STEPS) --batch_size=$(LEROBOT_BATCH) --num_workers=$(LEROBOT_DATA_WORKERS) \
+			--save_freq=$(LEROBOT_SAVE_FREQ) --log_freq=50 --eval_freq=0 --wandb.enable=false \
+			--output_dir=$(LEROBOT_TRAIN_DIR) $(LEROBOT_TRAIN_ARGS); \
+	fi
+
+# path= the checkpoint checkpoints/last points to, by its step: part of the run's config, so the run resumes only
+# with that checkpoint (after training on, the old run is refused: another LEROBOT_RUN, or delete it). The adapter
+# refuses the recorded episodes, named by the checkpoint's train_config.json.
+lerobot-demo-eval: lerobot-demo-train install-all
+	@bash suites/libero/setup_system.sh
+	OMP_NUM_THREADS=1 $(LEROBOT_ENV) $(VENV)/bin/vla-bench eval $(LIBERO_EVAL_COMMON) --policy lerobot \
+		--policy-arg path=$$(readlink -f $(LEROBOT_LAST))/pretrained_model --policy-python $(LEROBOT_VENV)/bin/python \
+		--policy-workers 1 --run-name $(LEROBOT_RUN) --label $(LEROBOT_RUN) $(LEROBOT_EVAL_ARGS)
+
+# every other run of $(LIBERO_DIR)/eval that exists (the floors and UD-VLA of train-demo-libero, each the baseline A
+# against B = act, paired on the episodes both have); a run not there is named and left out
+lerobot-demo-compare: lerobot-demo-eval
+	@set -e; act=$(LIBERO_DIR)/eval/$(LEROBOT_RUN); runs=; \
+	for r in $(LEROBOT_OTHERS); do \
+		if [ -f $(LIBERO_DIR)/eval/$$r/episodes.jsonl ]; then runs="$$runs $(LIBERO_DIR)/eval/$$r"; \
+			$(VENV)/bin/vla-bench compare $(LIBERO_DIR)/eval/$$r $$act --out $(LEROBOT_DIR)/compare/$$r > /dev/null; \
+			echo "paired: $(LEROBOT_DIR)/compare/$$r/compare.md ($$r vs $(LEROBOT_RUN))"; \
+		else echo "no run $(LIBERO_DIR)/eval/$$r (make train-demo-libero-eval makes it): not compared"; fi; \
+	done; \
+	$(VENV)/bin/vla-bench report $$act $$runs --format md --out $(LEROBOT_DIR)/report > /dev/null; \
+	echo "report: $(LEROBOT_DIR)/report/report.md"
+
+lerobot-demo: lerobot-demo-compare

@@ -412,3 +412,76 @@ def test_the_harness_evaluates_the_checkpoint_under_its_own_interpreter(checkpoi
     assert built["class"] == "LeRobotPolicy" and built["interpreter"]["path"] == str(LR_PY)
     assert built["options"]["type"] == "act" and built["options"]["execution"] == "chunk"
     assert built["options"]["lerobot"] == "0.4.4"
+
+
+# `make lerobot-demo` (#28 part 4) in miniature, through the Makefile itself: the LIBERO-Goal recording of
+# train-demo-libero (one init state of one task), a tiny ACT by lerobot-train (stopped after 2 steps, then resumed
+# to 4), evaluated from .venv-lerobot on the official trial 0 beside a floor run, compared and reported; a rerun
+# redoes nothing.
+DEMO_TINY = ("--policy.dim_model=32 --policy.n_heads=2 --policy.dim_feedforward=64 --policy.n_encoder_layers=1 "
+             "--policy.n_decoder_layers=1 --policy.latent_dim=8")
+
+
+def _make_demo(target: str, tmp: Path, **extra: str) -> subprocess.CompletedProcess:
+    args = {"LIBERO_DIR": str(tmp / "libero"), "LEROBOT_DIR": str(tmp / "lerobot"), "LIBERO_TASKS": "turn_on_the_stove",
+            "LIBERO_REC": "10:11", "LIBERO_EVAL": "0:1", "LIBERO_RENDER": "64", "LIBERO_WORKERS": "1",
+            "LEROBOT_STEPS": "4", "LEROBOT_BATCH": "4", "LEROBOT_CHUNK": "10", "LEROBOT_SAVE_FREQ": "2",
+            "LEROBOT_DATA_WORKERS": "0", "LEROBOT_POLICY_ARGS": DEMO_TINY, **extra}
+    return subprocess.run(["make", "--no-print-directory", "-C", str(REPO), target,
+                           *(f"{k}={v}" for k, v in args.items())], capture_output=True, text=True,
+                          env={**lr_env(tmp), "PYTHONWARNINGS": "ignore"}, timeout=900)
+
+
+@pytest.mark.libero
+@pytest.mark.slow
+def test_make_lerobot_demo_records_trains_evaluates_compares_and_resumes(tmp_path):
+    pytest.importorskip("libero")
+    libero = tmp_path / "libero"
+    # a floor run of the same episodes, as train-demo-libero-eval leaves it (the others are absent: not compared)
+    floor = subprocess.run([sys.executable, "-m", "vla_bench.cli", "eval", "--suite", "libero", "--split", "libero_goal",
+                            "--suite-arg", "image_size=64", "--task", "turn_on_the_stove", "--episode-range-per-task",
+                            "0:1", "--workers", "1", "--results-dir", str(libero / "eval"), "--no-report",
+                            "--no-progress", "--policy", "zero", "--run-name", "zero"], capture_output=True, text=True,
+                           cwd=REPO, timeout=600)
+    assert floor.returncode == 0, floor.stderr[-3000:]
+
+    # training stopped after 2 steps (as by a Ctrl-C after the first checkpoint) ...
+    r = _make_demo("lerobot-demo-train", tmp_path, LEROBOT_STEPS="2")
+    assert r.returncode == 0, r.stdout[-3000:] + r.stderr[-3000:]
+    train = tmp_path / "lerobot" / "train"
+    assert json.loads((train / "checkpoints" / "last" / "training_state" / "training_step.json").read_text()) == {"step": 2}
+    # ... is resumed by the recipe (lerobot-train --resume) to its 4 steps, then evaluated, compared, reported
+    r = _make_demo("lerobot-demo", tmp_path)
+    log = r.stdout + r.stderr
+    assert r.returncode == 0, log[-6000:]
+    assert "resuming at step 2 of 4" in log and "--resume=true" in log, log[-3000:]
+    assert json.loads((train / "checkpoints" / "last" / "training_state" / "training_step.json").read_text()) == {"step": 4}
+    model = train / "checkpoints" / "000004" / "pretrained_model"
+    cfg = json.loads((model / "config.json").read_text())
+    assert cfg["type"] == "act" and cfg["chunk_size"] == 10 and cfg["dim_model"] == 32
+    assert set(cfg["input_features"]) == {"observation.images.agentview", "observation.images.wrist",
+                                          "observation.state"}
+    assert Path(json.loads((model / "train_config.json").read_text())["dataset"]["root"]) == libero / "data"
+
+    act = libero / "eval" / "act"
+    eps = [json.loads(x) for x in (act / "episodes.jsonl").read_text().splitlines() if x.strip()]
+    assert len(eps) == 1 and eps[0]["error"] is None and eps[0]["steps"] > 0, eps
+    zero = [json.loads(x) for x in (libero / "eval" / "zero" / "episodes.jsonl").read_text().splitlines()]
+    assert eps[0]["episode_id"] == zero[0]["episode_id"] == "t07_e00"  # the official trial, not the recorded 10
+    man = json.loads((act / "manifest.json").read_text())
+    assert man["policy_built"]["class"] == "LeRobotPolicy" and man["policy_built"]["interpreter"]["path"].endswith(
+        ".venv-lerobot/bin/python")
+    assert man["policy_config"]["options"]["path"] == str(model.resolve())  # `last` pinned by its step
+    assert any("render_size=64" in d for d in man["deviations"]), man["deviations"]
+    assert "McNemar" in (tmp_path / "lerobot" / "compare" / "zero" / "compare.md").read_text()
+    assert "no run" in log and not (tmp_path / "lerobot" / "compare" / "udvla").exists()
+    report = (tmp_path / "lerobot" / "report" / "report.md").read_text()
+    assert "| act " in report and "| zero " in report, report[:2000]
+
+    # run again: every stage finds its work done
+    before = (act / "episodes.jsonl").read_bytes(), (model / "model.safetensors").stat().st_mtime_ns
+    r = _make_demo("lerobot-demo", tmp_path)
+    log = r.stdout + r.stderr
+    assert r.returncode == 0, log[-6000:]
+    assert "lerobot-train: done (4 steps" in log and "lerobot-train --" not in log, log[-3000:]
+    assert ((act / "episodes.jsonl").read_bytes(), (model / "model.safetensors").stat().st_mtime_ns) == before
