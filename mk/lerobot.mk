@@ -48,7 +48,8 @@ test-lerobot: $(LEROBOT_VENV)/.stamp $(if $(wildcard $(or $(VENV),.venv)/.stamp-
 # runs that exists and one report over them all. Each stage resumes: lerobot-train from checkpoints/last (--resume),
 # eval from its episodes.jsonl, and compare/report are recomputed (seconds).
 # Full size: LeRobot's ACT with a smaller transformer (dim 256, feed-forward 1024; ResNet-18 kept, from scratch: no
-# ImageNet download here), batch 8, chunk 50, 1400 steps: about 60 min on 2 cores (2.6 s/step measured, docs/lerobot.md).
+# ImageNet download here), batch 8, chunk 50, 1400 steps: about 50-60 min on 2 idle cores (4.3 CPU-s/step measured;
+# docs/lerobot.md).
 LEROBOT_DIR ?= results/lerobot-libero
 LEROBOT_RUN ?= act
 LEROBOT_STEPS ?= 1400
@@ -99,11 +100,11 @@ lerobot-demo-eval: lerobot-demo-train install-all
 		--policy-workers 1 --run-name $(LEROBOT_RUN) --label $(LEROBOT_RUN) $(LEROBOT_EVAL_ARGS)
 
 # every other run of $(LIBERO_DIR)/eval that exists (the floors and UD-VLA of train-demo-libero, each the baseline A
-# against B = act, paired on the episodes both have); a run not there is named and left out
+# against B = act, paired on the episodes both have); a run not there (or with no episode yet) is named and left out
 lerobot-demo-compare: lerobot-demo-eval
 	@set -e; act=$(LIBERO_DIR)/eval/$(LEROBOT_RUN); runs=; \
 	for r in $(LEROBOT_OTHERS); do \
-		if [ -f $(LIBERO_DIR)/eval/$$r/episodes.jsonl ]; then runs="$$runs $(LIBERO_DIR)/eval/$$r"; \
+		if [ -s $(LIBERO_DIR)/eval/$$r/episodes.jsonl ]; then runs="$$runs $(LIBERO_DIR)/eval/$$r"; \
 			$(VENV)/bin/vla-bench compare $(LIBERO_DIR)/eval/$$r $$act --out $(LEROBOT_DIR)/compare/$$r > /dev/null; \
 			echo "paired: $(LEROBOT_DIR)/compare/$$r/compare.md ($$r vs $(LEROBOT_RUN))"; \
 		else echo "no run $(LIBERO_DIR)/eval/$$r (make train-demo-libero-eval makes it): not compared"; fi; \
