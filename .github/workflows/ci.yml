@@ -88,6 +88,12 @@ jobs:
       - name: Tests
         run: make test
 
+      # LeRobot's own code (lerobot 0.4.4, torch 2.10) in its own venv, .venv-lerobot (mk/lerobot.mk): about 4 min
+      # to build (a 3 GB torch download) and 3-4 min of tests (tests/test_lerobot_loop.py, skipped by make test
+      # when that venv is absent).
+      - name: LeRobot loop
+        run: make test-lerobot
+
       - name: Asset status
         if: always()
         run: .venv/bin/vla-bench assets verify || true
