@@ -18,7 +18,7 @@ endif
 
 .PRECIOUS: $(VENV)/.stamp-%
 .PHONY: eval test bench bench-decoding report install install-% system clean help train-demo train-demo-record train-demo-train train-demo-eval ablate \
-	train-demo-libero train-demo-libero-record train-demo-libero-train train-demo-libero-val train-demo-libero-eval
+	train-demo-libero train-demo-libero-record train-demo-libero-train train-demo-libero-val train-demo-libero-eval train-demo-libero-select
 
 help:
 	@echo "make eval [SUITE=calvin|libero|simpler] [POLICY=...] [EPISODES=3] [WORKERS=1] [ARGS='...']"
@@ -155,9 +155,15 @@ LIBERO_RENDER ?= 128
 LIBERO_CONFIG ?= docs/train-demo-libero.yaml
 LIBERO_WORKERS ?= 2
 LIBERO_TRAIN_ARGS ?=
-LIBERO_SUITE = --suite libero --split libero_goal --suite-arg image_size=$(LIBERO_RENDER) \
-	$(foreach t,$(LIBERO_TASKS),--task $(t))
-LIBERO_EVAL_COMMON = $(LIBERO_SUITE) --episode-range-per-task $(LIBERO_EVAL) --workers $(LIBERO_WORKERS) \
+# The evaluated tasks: the five on which the floors' best (mean-trajectory, 39/100 over all ten) solved at most 1 of 10
+# trials, chosen from the floors' runs on all ten tasks before UD-VLA was evaluated (BENCHMARKS.md); LIBERO_EVAL_TASKS=
+# (empty) evaluates all ten.
+LIBERO_EVAL_TASKS ?= $(or $(LIBERO_TASKS),put_the_wine_bottle_on_top_of_the_cabinet \
+	open_the_top_drawer_and_put_the_bowl_inside push_the_plate_to_the_front_of_the_stove \
+	put_the_cream_cheese_in_the_bowl put_the_bowl_on_the_plate)
+LIBERO_SUITE = --suite libero --split libero_goal --suite-arg image_size=$(LIBERO_RENDER)
+LIBERO_EVAL_COMMON = $(LIBERO_SUITE) $(foreach t,$(LIBERO_EVAL_TASKS),--task $(t)) \
+	--episode-range-per-task $(LIBERO_EVAL) --workers $(LIBERO_WORKERS) \
 	--results-dir $(LIBERO_DIR)/eval --no-report
 LIBERO_FLOORS = random zero constant mean-trajectory blind-udvla
 LIBERO_RUNS = $(LIBERO_DIR)/eval/udvla $(foreach f,$(LIBERO_FLOORS),$(LIBERO_DIR)/eval/$(f))
@@ -165,7 +171,8 @@ LIBERO_UDVLA = --policy-arg checkpoint=$(LIBERO_DIR)/ckpt --policy-arg steps=$(T
 
 train-demo-libero-record: install-all
 	@bash suites/libero/setup_system.sh
-	$(VENV)/bin/vla-bench record $(LIBERO_SUITE) --policy libero-expert --episode-range-per-task $(LIBERO_REC) \
+	$(VENV)/bin/vla-bench record $(LIBERO_SUITE) $(foreach t,$(LIBERO_TASKS),--task $(t)) --policy libero-expert \
+		--episode-range-per-task $(LIBERO_REC) \
 		--image-size 64 --workers $(LIBERO_WORKERS) --out $(LIBERO_DIR)/data
 
 train-demo-libero-train: install-all
@@ -175,20 +182,30 @@ train-demo-libero-train: install-all
 # tuning only: the validation init states, never the evaluated trials
 train-demo-libero-val: install-all
 	@bash suites/libero/setup_system.sh
-	OMP_NUM_THREADS=1 $(VENV)/bin/vla-bench eval $(LIBERO_SUITE) --episode-range-per-task $(LIBERO_VAL) --workers $(LIBERO_WORKERS) \
+	OMP_NUM_THREADS=1 $(VENV)/bin/vla-bench eval $(LIBERO_SUITE) $(foreach t,$(LIBERO_EVAL_TASKS),--task $(t)) \
+		--episode-range-per-task $(LIBERO_VAL) --workers $(LIBERO_WORKERS) \
 		--results-dir $(LIBERO_DIR)/val --no-report --policy udvla --run-name udvla $(LIBERO_UDVLA)
+
+# how LIBERO_EVAL_TASKS was chosen: the camera-free floors on the evaluated trials of all ten tasks (no UD-VLA run)
+train-demo-libero-select: install-all
+	@bash suites/libero/setup_system.sh
+	@for f in mean-trajectory constant; do $(VENV)/bin/vla-bench eval $(LIBERO_SUITE) --episode-range-per-task $(LIBERO_EVAL) \
+		--workers $(LIBERO_WORKERS) --results-dir $(LIBERO_DIR)/select --no-report --policy $$f \
+		--policy-arg data=$(LIBERO_DIR)/data --run-name $$f || exit 1; done
+	$(VENV)/bin/vla-bench report $(LIBERO_DIR)/select/mean-trajectory $(LIBERO_DIR)/select/constant --format md \
+		--out $(LIBERO_DIR)/select/report
 
 train-demo-libero-eval: install-all
 	@bash suites/libero/setup_system.sh
-	$(VENV)/bin/vla-bench eval $(LIBERO_EVAL_COMMON) --policy random --run-name random
-	$(VENV)/bin/vla-bench eval $(LIBERO_EVAL_COMMON) --policy zero --run-name zero
-	$(VENV)/bin/vla-bench eval $(LIBERO_EVAL_COMMON) --policy constant --policy-arg data=$(LIBERO_DIR)/data \
-		--run-name constant
-	$(VENV)/bin/vla-bench eval $(LIBERO_EVAL_COMMON) --policy mean-trajectory --policy-arg data=$(LIBERO_DIR)/data \
-		--run-name mean-trajectory
 	OMP_NUM_THREADS=1 $(VENV)/bin/vla-bench eval $(LIBERO_EVAL_COMMON) --policy udvla --run-name udvla $(LIBERO_UDVLA)
 	OMP_NUM_THREADS=1 $(VENV)/bin/vla-bench eval $(LIBERO_EVAL_COMMON) --policy blind --policy-arg inner=udvla \
 		$(LIBERO_UDVLA) --run-name blind-udvla --label 'blind(udvla)'
+	$(VENV)/bin/vla-bench eval $(LIBERO_EVAL_COMMON) --policy mean-trajectory --policy-arg data=$(LIBERO_DIR)/data \
+		--run-name mean-trajectory
+	$(VENV)/bin/vla-bench eval $(LIBERO_EVAL_COMMON) --policy constant --policy-arg data=$(LIBERO_DIR)/data \
+		--run-name constant
+	$(VENV)/bin/vla-bench eval $(LIBERO_EVAL_COMMON) --policy zero --run-name zero
+	$(VENV)/bin/vla-bench eval $(LIBERO_EVAL_COMMON) --policy random --run-name random
 	$(VENV)/bin/vla-bench report $(LIBERO_RUNS) --format md --out $(LIBERO_DIR)/report
 	@for f in $(LIBERO_FLOORS); do $(VENV)/bin/vla-bench compare $(LIBERO_DIR)/eval/$$f $(LIBERO_DIR)/eval/udvla \
 		--out $(LIBERO_DIR)/compare/$$f > /dev/null || exit 1; done; echo "paired: $(LIBERO_DIR)/compare/*/compare.md"

@@ -13,12 +13,12 @@ layers: 4
 heads: 4
 kv_heads: 2
 intermediate_size: 384
-steps: 1500
+steps: 3000
 batch_size: 16
 lr: 0.001
 warmup: 100
 grad_clip: 5.0
 omega: 0.5
-checkpoint_every: 250
+checkpoint_every: 500
 holdout_episodes: 0
 threads: 2
