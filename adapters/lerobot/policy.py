@@ -39,7 +39,7 @@ from vla_bench.types import Observation, VlaBenchError
 IMAGE_PREFIX = "observation.images."
 STATE_KEY = "observation.state"
 EXECUTIONS = ("auto", "chunk", "step")
-INSTALL_HINT = ("LeRobot pins torch<2.11, so it has its own venv: build it with `make .venv-lerobot/.stamp` and run "
+INSTALL_HINT = ("LeRobot pins torch<2.11, so it has its own venv: build it with `make install-lerobot` and run "
                 "under --policy-python .venv-lerobot/bin/python (docs/lerobot.md)")
 
 
