@@ -17,7 +17,7 @@ export VLA_BENCH_ASSETS ?= $(abspath ../shared/assets)
 endif
 
 .PRECIOUS: $(VENV)/.stamp-%
-.PHONY: eval test bench bench-decoding report install install-% system clean help train-demo train-demo-record train-demo-train train-demo-eval ablate \
+.PHONY: eval test bench bench-decoding report install install-% system clean help train-demo train-demo-record train-demo-train train-demo-eval train-demo-floors ablate ablate-l1-data \
 	train-demo-libero train-demo-libero-record train-demo-libero-train train-demo-libero-val train-demo-libero-eval train-demo-libero-select
 
 help:
@@ -121,9 +121,8 @@ train-demo-record: install-calvin assets-calvin
 train-demo-train: install-all
 	$(VENV)/bin/vla-bench train udvla --data $(TRAIN_DIR)/data --out $(TRAIN_DIR)/ckpt --config $(TRAIN_CONFIG)
 
-train-demo-eval: install-all
-	OMP_NUM_THREADS=1 $(VENV)/bin/vla-bench eval $(EVAL_COMMON) --policy udvla --run-name udvla \
-		--policy-arg checkpoint=$(TRAIN_DIR)/ckpt --policy-arg steps=$(TRAIN_STEPS_DECODE)
+# the floors that need no checkpoint (blind-udvla does: train-demo-eval), on the held-out sequences
+train-demo-floors: install-calvin
 	$(VENV)/bin/vla-bench eval $(EVAL_COMMON) --policy random --run-name random
 	$(VENV)/bin/vla-bench eval $(EVAL_COMMON) --policy zero --run-name zero
 	$(VENV)/bin/vla-bench eval $(EVAL_COMMON) --policy constant --policy-arg data=$(TRAIN_DIR)/data --run-name constant
@@ -131,6 +130,11 @@ train-demo-eval: install-all
 		--policy-arg stat=midpoint --run-name constant-midpoint --label constant-midpoint
 	$(VENV)/bin/vla-bench eval $(EVAL_COMMON) --policy mean-trajectory --policy-arg data=$(TRAIN_DIR)/data \
 		--run-name mean-trajectory
+
+train-demo-eval: install-all
+	OMP_NUM_THREADS=1 $(VENV)/bin/vla-bench eval $(EVAL_COMMON) --policy udvla --run-name udvla \
+		--policy-arg checkpoint=$(TRAIN_DIR)/ckpt --policy-arg steps=$(TRAIN_STEPS_DECODE)
+	$(MAKE) --no-print-directory train-demo-floors
 	OMP_NUM_THREADS=1 $(VENV)/bin/vla-bench eval $(EVAL_COMMON) --policy blind --policy-arg inner=udvla \
 		--policy-arg checkpoint=$(TRAIN_DIR)/ckpt --policy-arg steps=$(TRAIN_STEPS_DECODE) --run-name blind-udvla \
 		--label 'blind(udvla)'
@@ -218,22 +222,36 @@ clean:
 # The UD-VLA paper's ablations at small scale (docs/ablations.md): `vla-bench ablate --preset medium` on the
 # train-demo recording, one process per seed (one core each) into the same folder, then one run over all seeds
 # that finds everything done and writes the combined tables. ABLATE_PRESET=small is the 1-hour miniature.
-# ABLATE_ARGS adds options, e.g. ABLATE_ARGS='--set eval.episodes_per_task=2'.
+# ABLATE_ARGS adds options, e.g. ABLATE_ARGS='--set eval.episodes_per_task=2'. After medium, `--preset heldout`: the same
+# models (not retrained) on the held-out sequences beside every floor, into ABLATE_OUT-heldout (ABLATE_HELDOUT=0:
+# not run). The decoding cells' action L1 is measured on ABLATE_L1_DATA: the expert on those held-out sequences
+# (make ablate-l1-data), frames no model was trained on.
 ABLATE_DATA ?= $(TRAIN_DIR)/data
 ABLATE_OUT ?= results/ablate-medium
 ABLATE_PRESET ?= medium
 ABLATE_SEEDS ?= 0 1
 ABLATE_ARGS ?=
-ABLATE = OMP_NUM_THREADS=1 $(VENV)/bin/vla-bench ablate --preset $(ABLATE_PRESET) --data $(ABLATE_DATA) --out $(ABLATE_OUT)
+ABLATE_HELDOUT ?= 1
+ABLATE_L1_DATA ?= $(TRAIN_DIR)/heldout-data
+ABLATE_BIN = OMP_NUM_THREADS=1 $(VENV)/bin/vla-bench ablate --data $(ABLATE_DATA)
 comma := ,
 empty :=
 space := $(empty) $(empty)
-ablate: install-all
-	@test -f $(ABLATE_DATA)/meta/info.json || { echo "no dataset at $(ABLATE_DATA): run make train-demo-record first"; exit 1; }
-	@mkdir -p $(ABLATE_OUT)
+# $(call ablate_seeds,PRESET,OUT,ARGS): one process per seed, then one over all seeds (the combined tables)
+define ablate_seeds
+	@mkdir -p $(2)
 	@pids=""; for s in $(ABLATE_SEEDS); do \
-		echo "seed $$s: log in $(ABLATE_OUT)/seed$$s.log"; \
-		$(ABLATE) --set seeds=$$s $(ABLATE_ARGS) > $(ABLATE_OUT)/seed$$s.log 2>&1 & pids="$$pids $$!"; \
+		echo "seed $$s: log in $(2)/seed$$s.log"; \
+		$(ABLATE_BIN) --preset $(1) --out $(2) $(3) --set seeds=$$s $(ABLATE_ARGS) > $(2)/seed$$s.log 2>&1 & pids="$$pids $$!"; \
 	done; rc=0; for p in $$pids; do wait $$p || rc=1; done; \
-	test $$rc = 0 || { echo "a seed's run failed: see $(ABLATE_OUT)/seed*.log (rerun make ablate to resume)"; exit 1; }
-	$(ABLATE) --set seeds=$(subst $(space),$(comma),$(strip $(ABLATE_SEEDS))) $(ABLATE_ARGS)
+	test $$rc = 0 || { echo "a seed's run failed: see $(2)/seed*.log (rerun make ablate to resume)"; exit 1; }
+	$(ABLATE_BIN) --preset $(1) --out $(2) $(3) --set seeds=$(subst $(space),$(comma),$(strip $(ABLATE_SEEDS))) $(ABLATE_ARGS)
+endef
+.PHONY: ablate-l1-data
+ablate-l1-data: install-calvin assets-calvin
+	$(VENV)/bin/vla-bench record --suite calvin --split D_D --suite-arg chain_length=1 --policy calvin-expert \
+		$(TRAIN_EVAL_SEL) $(foreach t,$(TRAIN_TASKS),--subtask $(t)) --image-size 64 --workers 2 --out $(ABLATE_L1_DATA)
+ablate: install-all ablate-l1-data
+	@test -f $(ABLATE_DATA)/meta/info.json || { echo "no dataset at $(ABLATE_DATA): run make train-demo-record first"; exit 1; }
+	$(call ablate_seeds,$(ABLATE_PRESET),$(ABLATE_OUT),--set l1_data=$(ABLATE_L1_DATA))
+	$(if $(and $(filter 1,$(ABLATE_HELDOUT)),$(filter medium,$(ABLATE_PRESET))),$(call ablate_seeds,heldout,$(ABLATE_OUT)-heldout,--set models_dir=$(ABLATE_OUT)/models))

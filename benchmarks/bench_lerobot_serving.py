@@ -11,6 +11,11 @@ of each chunk open loop and calls the policy that much less.
 
     python benchmarks/bench_lerobot_serving.py [--work DIR] [--record-per-task 2] [--eval-per-task 2]
         [--train-steps 20] [--image-size 32] [--n-action-steps 1] [--rounds 1]
+        [--checkpoint PATH --eval-start 10]   # a trained checkpoint instead (e.g. make lerobot-demo-calvin's)
+
+``--checkpoint`` serves a LeRobot ``pretrained_model`` trained on CALVIN (the cameras and state of a `vla-bench
+record` CALVIN recording), e.g. the full-size ACT of `make lerobot-demo-calvin`, on the sequences from
+``--eval-start`` of each task (10: the ones its recording, 0..9, does not hold); nothing is recorded or trained.
 
 Run under .venv (CALVIN, `vla-bench eval`); needs .venv-lerobot (`make install-lerobot`). Prints a markdown table:
 per arm, the episodes, policy calls and wall of the eval command (including the start of the policy service, the
@@ -76,7 +81,7 @@ def prepare(args, work: Path) -> Path:
 def evaluate(args, work: Path, ckpt: Path, name: str, max_batch: int) -> dict:
     out = work / "runs" / name
     shutil.rmtree(out, ignore_errors=True)
-    start = args.record_per_task
+    start = args.record_per_task if args.eval_start is None else args.eval_start
     wall = _run([sys.executable, "-m", "vla_bench.cli", "eval", *SUITE, *_tasks(), "--episode-range-per-task",
                  f"{start}:{start + args.eval_per_task}", "--policy", "lerobot", "--policy-arg", f"path={ckpt}",
                  "--policy-arg", f"n_action_steps={args.n_action_steps}", "--policy-python",
@@ -102,19 +107,27 @@ def main() -> None:
     ap.add_argument("--image-size", type=int, default=32)
     ap.add_argument("--n-action-steps", type=int, default=1)
     ap.add_argument("--rounds", type=int, default=1)
+    ap.add_argument("--checkpoint", default=None, help="a trained pretrained_model folder (nothing is recorded or "
+                                                       "trained)")
+    ap.add_argument("--eval-start", type=int, default=None, help="first evaluated sequence of each task "
+                                                                 "(default: --record-per-task)")
     args = ap.parse_args()
     if not (LR_VENV / "bin" / "python").exists():
         raise SystemExit(".venv-lerobot is absent: `make install-lerobot` (docs/lerobot.md)")
     work = Path(args.work or REPO / "results" / "bench-lerobot-serving").resolve()
     work.mkdir(parents=True, exist_ok=True)
-    ckpt = prepare(args, work)
+    ckpt = Path(args.checkpoint).resolve() if args.checkpoint else prepare(args, work)
+    if not (ckpt / "config.json").exists() and not (ckpt / "pretrained_model").exists() and \
+            not (ckpt / "checkpoints").exists():
+        raise SystemExit(f"{ckpt}: not a LeRobot checkpoint (no config.json, pretrained_model/ or checkpoints/)")
     arms = {"batched (--max-batch 8)": 8, "one call at a time (--max-batch 1)": 1}
     got: dict[str, list[dict]] = {a: [] for a in arms}
     for r in range(args.rounds):
         order = list(arms) if r % 2 == 0 else list(reversed(arms))
         for a in order:
             got[a].append(evaluate(args, work, ckpt, f"r{r}-mb{arms[a]}", arms[a]))
-    print(f"LeRobot ACT (tiny, {args.train_steps} steps) served from .venv-lerobot, 2 CALVIN env workers, "
+    what = f"ACT {ckpt}" if args.checkpoint else f"ACT (tiny, {args.train_steps} steps)"
+    print(f"LeRobot {what} served from .venv-lerobot, 2 CALVIN env workers, "
           f"{args.eval_per_task} episodes x {len(TASKS)} tasks, n_action_steps={args.n_action_steps}, "
           f"{args.rounds} round(s); {platform.processor() or platform.machine()}, {os.cpu_count()} CPUs\n")
     print("| arm | episodes | env steps | policy calls | eval wall (s) | episodes/s | env steps/s |")

@@ -64,52 +64,84 @@ LEROBOT_TRAIN_ARGS ?=
 LEROBOT_EVAL_ARGS ?=
 LEROBOT_ENV = HF_HUB_OFFLINE=1 WANDB_MODE=disabled TOKENIZERS_PARALLELISM=false
 LEROBOT_TRAIN_DIR = $(abspath $(LEROBOT_DIR))/train
-LEROBOT_LAST = $(LEROBOT_TRAIN_DIR)/checkpoints/last
 LEROBOT_OTHERS = udvla $(LIBERO_FLOORS)
 
-.PHONY: lerobot-demo lerobot-demo-train lerobot-demo-eval lerobot-demo-compare
-# steps, batch, chunk ... only apply to a fresh run; a resumed one keeps its train_config.json, except LEROBOT_STEPS
+# $(call lerobot_train,DATASET,TRAIN_DIR,REPO_ID,STEPS,CHUNK,ACTION_STEPS): lerobot-train ACT on DATASET into TRAIN_DIR,
+# or resume it from checkpoints/last, or nothing when it holds STEPS steps.
+# steps, batch, chunk ... only apply to a fresh run; a resumed one keeps its train_config.json, except STEPS
 # (raise it to train on) and LEROBOT_SAVE_FREQ. A folder without a checkpoint yet (stopped before the first save)
 # starts again.
-lerobot-demo-train: $(LEROBOT_VENV)/.stamp train-demo-libero-record
-	@set -e; state=$(LEROBOT_LAST)/training_state/training_step.json; \
+define lerobot_train
+	@set -e; state=$(2)/checkpoints/last/training_state/training_step.json; \
 	if [ -f $$state ]; then step=$$(tr -dc 0-9 < $$state); \
-		if [ $$step -ge $(LEROBOT_STEPS) ]; then echo "lerobot-train: done ($$step steps, $(LEROBOT_LAST))"; exit 0; fi; \
-		echo "lerobot-train: resuming at step $$step of $(LEROBOT_STEPS)"; \
+		if [ $$step -ge $(4) ]; then echo "lerobot-train: done ($$step steps, $(2)/checkpoints/last)"; exit 0; fi; \
+		echo "lerobot-train: resuming at step $$step of $(4)"; \
 		set -x; $(LEROBOT_ENV) $(LEROBOT_VENV)/bin/lerobot-train \
-			--config_path=$(LEROBOT_LAST)/pretrained_model/train_config.json --resume=true \
-			--steps=$(LEROBOT_STEPS) --save_freq=$(LEROBOT_SAVE_FREQ); \
-	else rm -rf $(LEROBOT_TRAIN_DIR); mkdir -p $(dir $(LEROBOT_TRAIN_DIR)); set -x; \
-		$(LEROBOT_ENV) $(LEROBOT_VENV)/bin/lerobot-train --dataset.repo_id=local/libero-goal \
-			--dataset.root=$(abspath $(LIBERO_DIR))/data --dataset.video_backend=pyav \
+			--config_path=$(2)/checkpoints/last/pretrained_model/train_config.json --resume=true \
+			--steps=$(4) --save_freq=$(LEROBOT_SAVE_FREQ); \
+	else rm -rf $(2); mkdir -p $(dir $(2)); set -x; \
+		$(LEROBOT_ENV) $(LEROBOT_VENV)/bin/lerobot-train --dataset.repo_id=$(3) \
+			--dataset.root=$(abspath $(1)) --dataset.video_backend=pyav \
 			--policy.type=act --policy.device=cpu --policy.push_to_hub=false \
 			--policy.pretrained_backbone_weights=$(LEROBOT_BACKBONE) \
-			--policy.chunk_size=$(LEROBOT_CHUNK) --policy.n_action_steps=$(LEROBOT_ACTION_STEPS) $(LEROBOT_POLICY_ARGS) \
-			--steps=$(LEROBOT_STEPS) --batch_size=$(LEROBOT_BATCH) --num_workers=$(LEROBOT_DATA_WORKERS) \
+			--policy.chunk_size=$(5) --policy.n_action_steps=$(6) $(LEROBOT_POLICY_ARGS) \
+			--steps=$(4) --batch_size=$(LEROBOT_BATCH) --num_workers=$(LEROBOT_DATA_WORKERS) \
 			--save_freq=$(LEROBOT_SAVE_FREQ) --log_freq=50 --eval_freq=0 --wandb.enable=false \
-			--output_dir=$(LEROBOT_TRAIN_DIR) $(LEROBOT_TRAIN_ARGS); \
+			--output_dir=$(2) $(LEROBOT_TRAIN_ARGS); \
 	fi
+endef
+
+# $(call lerobot_compare,EVAL_DIR,OTHERS,OUT): each run of EVAL_DIR named in OTHERS that exists (the baseline A)
+# against B = $(LEROBOT_RUN), paired on the episodes both have, and one report over them all; a run not there (or
+# with no episode yet) is named and left out
+define lerobot_compare
+	@set -e; act=$(1)/$(LEROBOT_RUN); runs=; \
+	for r in $(2); do \
+		if [ -s $(1)/$$r/episodes.jsonl ]; then runs="$$runs $(1)/$$r"; \
+			$(VENV)/bin/vla-bench compare $(1)/$$r $$act --out $(3)/compare/$$r > /dev/null; \
+			echo "paired: $(3)/compare/$$r/compare.md ($$r vs $(LEROBOT_RUN))"; \
+		else echo "no run $(1)/$$r: not compared"; fi; \
+	done; \
+	$(VENV)/bin/vla-bench report $$act $$runs --format md --out $(3)/report > /dev/null; \
+	echo "report: $(3)/report/report.md"
+endef
 
 # path= the checkpoint checkpoints/last points to, by its step: part of the run's config, so the run resumes only
 # with that checkpoint (after training on, the old run is refused: another LEROBOT_RUN, or delete it). The adapter
 # refuses the recorded episodes, named by the checkpoint's train_config.json.
+LEROBOT_EVAL = --policy lerobot --policy-python $(LEROBOT_VENV)/bin/python --policy-workers 1 \
+	--run-name $(LEROBOT_RUN) --label $(LEROBOT_RUN) $(LEROBOT_EVAL_ARGS) --policy-arg path=$$(readlink -f $(1)/checkpoints/last)/pretrained_model
+
+.PHONY: lerobot-demo lerobot-demo-train lerobot-demo-eval lerobot-demo-compare
+lerobot-demo-train: $(LEROBOT_VENV)/.stamp train-demo-libero-record
+	$(call lerobot_train,$(LIBERO_DIR)/data,$(LEROBOT_TRAIN_DIR),local/libero-goal,$(LEROBOT_STEPS),$(LEROBOT_CHUNK),$(LEROBOT_ACTION_STEPS))
+
 lerobot-demo-eval: lerobot-demo-train install-all
 	@bash suites/libero/setup_system.sh
-	OMP_NUM_THREADS=1 $(LEROBOT_ENV) $(VENV)/bin/vla-bench eval $(LIBERO_EVAL_COMMON) --policy lerobot \
-		--policy-arg path=$$(readlink -f $(LEROBOT_LAST))/pretrained_model --policy-python $(LEROBOT_VENV)/bin/python \
-		--policy-workers 1 --run-name $(LEROBOT_RUN) --label $(LEROBOT_RUN) $(LEROBOT_EVAL_ARGS)
+	OMP_NUM_THREADS=1 $(LEROBOT_ENV) $(VENV)/bin/vla-bench eval $(LIBERO_EVAL_COMMON) $(call LEROBOT_EVAL,$(LEROBOT_TRAIN_DIR))
 
-# every other run of $(LIBERO_DIR)/eval that exists (the floors and UD-VLA of train-demo-libero, each the baseline A
-# against B = act, paired on the episodes both have); a run not there (or with no episode yet) is named and left out
 lerobot-demo-compare: lerobot-demo-eval
-	@set -e; act=$(LIBERO_DIR)/eval/$(LEROBOT_RUN); runs=; \
-	for r in $(LEROBOT_OTHERS); do \
-		if [ -s $(LIBERO_DIR)/eval/$$r/episodes.jsonl ]; then runs="$$runs $(LIBERO_DIR)/eval/$$r"; \
-			$(VENV)/bin/vla-bench compare $(LIBERO_DIR)/eval/$$r $$act --out $(LEROBOT_DIR)/compare/$$r > /dev/null; \
-			echo "paired: $(LEROBOT_DIR)/compare/$$r/compare.md ($$r vs $(LEROBOT_RUN))"; \
-		else echo "no run $(LIBERO_DIR)/eval/$$r (make train-demo-libero-eval makes it): not compared"; fi; \
-	done; \
-	$(VENV)/bin/vla-bench report $$act $$runs --format md --out $(LEROBOT_DIR)/report > /dev/null; \
-	echo "report: $(LEROBOT_DIR)/report/report.md"
+	$(call lerobot_compare,$(LIBERO_DIR)/eval,$(LEROBOT_OTHERS),$(LEROBOT_DIR))
 
 lerobot-demo: lerobot-demo-compare
+
+# `make lerobot-demo-calvin`: the same loop on the CALVIN recipe (make train-demo): its recording ($(TRAIN_DIR)/data,
+# the first 10 sequences of each of the 8 articulated tasks, first subtask only), an ACT trained on it into
+# $(LEROBOT_CALVIN_DIR)/train, evaluated on the held-out sequences 10..13 of each task into $(TRAIN_DIR)/eval beside
+# UD-VLA and the floors of make train-demo-eval (make train-demo-floors runs the floors alone). CALVIN runs at
+# 30 Hz and a demonstration of these tasks is about 40 steps: a chunk of 20 (LEROBOT_CALVIN_CHUNK).
+LEROBOT_CALVIN_DIR ?= results/lerobot-calvin
+LEROBOT_CALVIN_STEPS ?= 3000
+LEROBOT_CALVIN_CHUNK ?= 20
+LEROBOT_CALVIN_ACTION_STEPS ?= $(LEROBOT_CALVIN_CHUNK)
+LEROBOT_CALVIN_TRAIN_DIR = $(abspath $(LEROBOT_CALVIN_DIR))/train
+
+.PHONY: lerobot-demo-calvin lerobot-demo-calvin-train lerobot-demo-calvin-eval
+lerobot-demo-calvin-train: $(LEROBOT_VENV)/.stamp train-demo-record
+	$(call lerobot_train,$(TRAIN_DIR)/data,$(LEROBOT_CALVIN_TRAIN_DIR),local/calvin-demo,$(LEROBOT_CALVIN_STEPS),$(LEROBOT_CALVIN_CHUNK),$(LEROBOT_CALVIN_ACTION_STEPS))
+
+lerobot-demo-calvin-eval: lerobot-demo-calvin-train install-calvin
+	OMP_NUM_THREADS=1 $(LEROBOT_ENV) $(VENV)/bin/vla-bench eval $(EVAL_COMMON) $(call LEROBOT_EVAL,$(LEROBOT_CALVIN_TRAIN_DIR))
+
+lerobot-demo-calvin: lerobot-demo-calvin-eval
+	$(call lerobot_compare,$(TRAIN_DIR)/eval,udvla $(TRAIN_FLOORS),$(LEROBOT_CALVIN_DIR))

@@ -189,12 +189,12 @@ def test_ablate_end_to_end_and_resume(tmp_path, toy_data):
     out = tmp_path / "ab"
     cfg = _cfg(toy_data, out)
     cells = plan(cfg)
-    assert len(cells) == 7 and cells[-1].decoder == "jacobi"
+    assert len(cells) == 8 and cells[-1].decoder == "jacobi"
     paths = Ablation(cfg, log=lambda m: None).run()
     assert {p.name for p in paths} >= {"attention.md", "attention.json", "visual_cot.md", "decoding.json"}
     n_eps = 2
     expected_mask = {"hybrid": "token_level", "causal": "causal", "bidirectional": "bidirectional",
-                     "actions_only": "token_level"}
+                     "actions_only": "token_level", "released": "released"}
     for ablation, variants in cfg.ablations.items():
         rep = json.loads((out / f"{ablation}.json").read_text())
         rows = [r for r in rep["rows"] if not r.get("baseline")]
@@ -223,6 +223,7 @@ def test_ablate_end_to_end_and_resume(tmp_path, toy_data):
         assert all(f"| {v} | 0 |" in md for v in variants)
     att = {r["variant"]: r for r in json.loads((out / "attention.json").read_text())["rows"]}
     assert [att[v]["paper_avg_len"] for v in ("causal", "bidirectional", "hybrid")] == [4.04, 4.32, 4.64]
+    assert "build_blockwise_attn_mask" in (out / "attention.md").read_text()  # which mask the paper's 4.64 is
     dec = {r["variant"]: r for r in json.loads((out / "decoding.json").read_text())["rows"]}
     assert dec["ar"]["paper_tokens_per_s"] == 50.2 and dec["jd3p"]["speed"]["forwards_per_call"] <= 3
 
@@ -287,6 +288,61 @@ def test_ablate_end_to_end_and_resume(tmp_path, toy_data):
     (pooled,) = rep["pooled"]["rows"]  # both seeds' episodes together
     assert pooled["n"] == 2 * n_eps and pooled["successes"] == sum(r["successes"] for r in rows)
     assert "Seeds 0, 1 pooled" in (out / "attention.md").read_text()
+
+
+def test_decoding_matched_cells_and_options(tmp_path, toy_data):
+    """The matched decoding arms: all on the causal model, each a decoder with explicit settings."""
+    from vla_bench.adapters.udvla.ablate_config import ABLATIONS, plan, policy_options
+
+    cfg = _cfg(toy_data, tmp_path, ablations={"decoding_matched": list(ABLATIONS["decoding_matched"])})
+    cells = plan(cfg)
+    assert len(cells) == 10 and {c.model for c in cells} == {"causal"}
+    assert [c.decoder_kind for c in cells].count("jd3p") == 7 and cells[-1].decoder_kind != "jacobi"
+    opts = {c.decoder: policy_options(cfg, tmp_path, c.decoder) for c in cells}
+    assert opts["ar"]["decoder"] == "ar" and "temperature" not in opts["ar"]  # AR's default: greedy
+    assert opts["ar-t1"] == {**opts["ar"], "temperature": 1.0}
+    assert opts["jd3p"]["steps"] == 3 and "temperature" not in opts["jd3p"]  # the decoding ablation's own cell
+    w = opts["jd3p-greedy-window-release"]
+    assert (w["decoder"], w["temperature"], w["steps"], w["schedule"]) == ("jd3p", 0.0, "window", "release")
+    assert opts["jd3p-greedy-48-literal"]["steps"] == 48 and opts["id-greedy"]["temperature"] == 0.0
+
+
+def test_decoding_matched_run_pairs_against_ar(tmp_path, toy_data):
+    """A matched-settings run: each arm paired with greedy AR (A), its settings and forwards in the table, the
+    action L1 on the same frames; then the same models on other episodes beside the floors, not retrained."""
+    from vla_bench.adapters.udvla.ablate import Ablation
+
+    out = tmp_path / "ab"
+    arms = ["ar", "ar_t1", "jd3p_greedy_window_release", "jd3p_greedy_24_literal"]
+    cfg = _cfg(toy_data, out, ablations={"decoding_matched": arms}, l1_samples=3, baselines=[])
+    Ablation(cfg, log=lambda m: None).run()
+    rep = json.loads((out / "decoding_matched.json").read_text())
+    rows = {r["variant"]: r for r in rep["rows"]}
+    assert [p["a"] for p in rep["paired"]] == ["ar"] * 3 and sorted(p["b"] for p in rep["paired"]) == sorted(arms[1:])
+    win = rows["jd3p_greedy_window_release"]
+    assert win["decoding"]["temperature"] == 0 and win["decoding"]["schedule"] == "release"
+    assert win["decode_steps"] == win["gen_window"] > 3  # steps=window: T = the generated window's length
+    assert win["speed"]["forwards_per_call"] == win["gen_window"]  # release schedule: every forward runs
+    assert rows["ar_t1"]["decoding"]["temperature"] == 1.0 and rows["ar"]["decoding"]["temperature"] == 0
+    for r in rows.values():
+        assert r["n"] == 2 and r["l1"]["frames"] == 3 and r["l1"]["action_l1"] >= 0 and not r["l1"]["held_out"]
+    assert len({r["l1"]["mean_chunk_l1"] for r in rows.values()}) == 1  # the same frames for every arm
+    md = (out / "decoding_matched.md").read_text()
+    assert f"t=0, release, conf max, EOA freeze, {win['gen_window']} steps" in md and "t=1, left to right" in md
+
+    # another OUT on the same models (models_dir): nothing retrained; the floors on the same episodes
+    log = []
+    other = _cfg(toy_data, tmp_path / "other", ablations={"attention": ["causal"]}, models_dir=str(out / "models"),
+                 baselines=["constant", "zero"], speed_calls=0)
+    Ablation(other, log=log.append).run()
+    assert not any(" train " in m or "prep:" in m for m in log), log
+    rep = json.loads((tmp_path / "other" / "attention.json").read_text())
+    floors = [r for r in rep["rows"] if r.get("baseline")]
+    assert [r["variant"] for r in floors] == ["baseline:constant", "baseline:zero"]
+    assert all(r["n"] == 2 and r["errors"] == 0 for r in floors)
+    assert {(p["a"], p["b"]) for p in rep["paired"]} == {("baseline:constant", "causal"), ("baseline:zero", "causal")}
+    with pytest.raises(VlaBenchError, match="l1_data"):
+        _cfg(toy_data, tmp_path, l1_data=str(tmp_path / "none"))
 
 
 @pytest.mark.calvin

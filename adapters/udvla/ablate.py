@@ -32,7 +32,7 @@ from typing import Any
 
 from vla_bench.types import VlaBenchError
 from vla_bench.adapters.udvla.ablate_config import (  # noqa: F401  (ABLATIONS: tests plan with it)
-    ABLATIONS, BASELINES, MODELS, PRESETS, AblateConfig, Cell, plan, policy_options,
+    ABLATIONS, BASELINES, MODELS, PRESETS, AblateConfig, Cell, baseline_options, plan, policy_options,
 )
 from vla_bench.adapters.udvla.ablate_report import ablation_report, report_markdown
 
@@ -44,6 +44,7 @@ class Ablation:
         self.cfg, self.progress = cfg, progress
         self.out = Path(cfg.out)
         self.out.mkdir(parents=True, exist_ok=True)
+        self.models = Path(cfg.models_dir) if cfg.models_dir else self.out / "models"
         self._logf = open(self.out / "ablate.log", "a")
         self._log = log or (lambda m: print(m, file=sys.stderr, flush=True))
         self.cells_done: dict[Cell, dict[str, Any]] = {}
@@ -58,7 +59,7 @@ class Ablation:
     def shared_prep(self) -> Path:
         from vla_bench.adapters.udvla.train_udvla import prepare
 
-        root = self.out / "shared"
+        root = self.models.parent / "shared"  # beside the models: another OUT reusing them reuses their prep
         prep = root / "prep"
         root.mkdir(parents=True, exist_ok=True)
         with open(root / "prep.lock", "w") as lock:  # processes for other seeds wait for it, then reuse it
@@ -75,7 +76,7 @@ class Ablation:
         return prep
 
     def model_dir(self, cell: Cell) -> Path:
-        return self.out / "models" / cell.model_dir_name
+        return self.models / cell.model_dir_name
 
     def train_model(self, cell: Cell) -> Path:
         from vla_bench.adapters.udvla.train_udvla import train
@@ -105,8 +106,9 @@ class Ablation:
 
     def evaluate_baseline(self, name: str, seed: int, model_dir: Path) -> Path:
         """A baseline policy on the same episodes (``midpoint`` reads the bundle's normaliser, shared by every
-        model of the run)."""
-        return self._evaluate(f"{name}-s{seed}", BASELINES[name], {"checkpoint": str(model_dir)}, f"baseline-{name}")
+        model of the run; the floors ``constant`` and ``mean-trajectory`` read the recording)."""
+        policy, opts = baseline_options(self.cfg, name, model_dir)
+        return self._evaluate(f"{name}-s{seed}", policy, opts, f"baseline-{name}")
 
     def _evaluate(self, run_name: str, policy: str, options: dict[str, Any], label: str) -> Path:
         """One cell through the runner on the run's episode selection; a finished run is not redone."""
@@ -189,8 +191,57 @@ class Ablation:
         out = {"calls": k, "calls_per_s": k / dt, "forwards_per_call": fw / k, "positions_per_call": pos / k,
                "fast_decodes": len(obs), "fast_fallbacks": fallbacks,
                "gen_window": pol.layout.gen_len, "threads": torch.get_num_threads(), "mask": pol.mask_rule,
-               "decode_mask": "causal" if cell.decoder in ("ar", "jacobi") else pol.mask_rule,
+               "decode_mask": "causal" if cell.decoder_kind in ("ar", "jacobi") else pol.mask_rule,
                "visual_cot": pol.layout.future_image, "decoding": pol.decoding(), "per_call": per_call}
+        path.parent.mkdir(parents=True, exist_ok=True)
+        path.write_text(json.dumps(out, indent=1))
+        return out
+
+    def action_l1(self, cell: Cell, model_dir: Path) -> dict[str, Any]:
+        """Action-chunk L1 of this cell's decodes against the recorded chunks, on the same ``l1_samples`` frames
+        of ``l1_data`` (held-out frames) for every cell; normalised, arm dimensions, as ``train_report``."""
+        n = self.cfg.l1_samples
+        path = self.out / "l1" / f"{cell.run_name}.json"
+        if not n:
+            return {}
+        if path.exists():
+            return json.loads(path.read_text())
+        import numpy as np
+        import torch
+
+        from vla_bench.adapters.udvla.policy import UDVLAPolicy
+        from vla_bench.adapters.udvla.train_report import _n, _obs
+        from vla_bench.adapters.udvla.train_udvla import action_chunks, load_lerobot, segments
+        from vla_bench.types import ActionSpec, EpisodeSpec
+
+        if self.cfg.threads:
+            torch.set_num_threads(self.cfg.threads)
+        data = self.cfg.l1_data or self.cfg.dataset
+        tc = json.loads((model_dir / "udvla.json").read_text())["policy"]["train_config"]
+        key = (tuple(tc["cameras"]), int(tc["chunk"]))
+        if getattr(self, "_l1", (None,))[0] != key:  # the frames and chunks, loaded once for every cell
+            fr = load_lerobot(data, tc["cameras"])
+            train = fr if data == self.cfg.dataset else load_lerobot(self.cfg.dataset, tc["cameras"])
+            mean_chunk = action_chunks(train.action, segments(train), key[1]).mean(0)  # the training data's
+            self._l1 = (key, fr, action_chunks(fr.action, segments(fr), key[1]), mean_chunk)
+        _, fr, real, mean_chunk = self._l1
+        idx = np.sort(np.random.default_rng(0).choice(len(fr.episode), size=min(n, len(fr.episode)), replace=False))
+        dim = fr.action.shape[1]
+        pol = UDVLAPolicy(**policy_options(self.cfg, model_dir, cell.decoder), seed=0)
+        pol.reset(EpisodeSpec(suite=self.cfg.eval.suite, split=self.cfg.eval.split or "", episode_id="l1", index=0,
+                              task="", subtasks=(), seed=0),
+                  ActionSpec(dim=dim, low=(-1.0,) * dim, high=(1.0,) * dim, gripper_index=dim - 1))
+        err, err_mean, grip = [], [], []
+        for i in idx:
+            a = pol.act(_obs(fr, int(i), tc["cameras"]))
+            k = min(len(a), len(real[i]))
+            err.append(float(np.abs(_n(pol.normalizer, a[:k]) - _n(pol.normalizer, real[i][:k]))[:, :-1].mean()))
+            err_mean.append(float(np.abs(_n(pol.normalizer, mean_chunk[:k]) -
+                                         _n(pol.normalizer, real[i][:k]))[:, :-1].mean()))
+            grip.append(float((np.sign(a[:k, -1]) == np.sign(real[i][:k, -1])).mean()))
+        out = {"frames": len(idx), "data": str(data), "held_out": bool(self.cfg.l1_data),
+               "action_l1": float(np.mean(err)), "mean_chunk_l1": float(np.mean(err_mean)),
+               "gripper_sign": float(np.mean(grip))}
         path.parent.mkdir(parents=True, exist_ok=True)
         path.write_text(json.dumps(out, indent=1))
         return out
@@ -209,7 +260,8 @@ class Ablation:
             d = self.train_model(cell)
             run = self.evaluate_cell(cell, d)
             sp = self.speed(cell, d)
-            self.cells_done[cell] = {"run": run, "model_dir": d, "speed": sp}
+            l1 = self.action_l1(cell, d)
+            self.cells_done[cell] = {"run": run, "model_dir": d, "speed": sp, "l1": l1}
             if i + 1 == len(cells) or cells[i + 1].seed != cell.seed:  # the seed's last cell: its baselines
                 for b in cfg.baselines:
                     self.evaluate_baseline(b, cell.seed, d)

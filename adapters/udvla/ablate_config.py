@@ -21,28 +21,64 @@ MODELS: dict[str, dict[str, Any]] = {
     "actions_only": {"visual_cot": False},           # no future image in the sequence ("Null" target)
     "current_image": {"future_offset": 0},           # reconstruct the current frame ("Current Image" target)
     "future_k20": {"future_offset": 20},             # a second future horizon (+20 steps instead of the base +k)
+    # the release's block mask (`build_blockwise_attn_mask`): current views, future views and actions one
+    # bidirectional block, which the paper's 4.64 was measured with (docs/udvla.md)
+    "released": {"mask_rule": "released"},
 }
 # the fields a model variant may change and still share the base config's prep (normaliser, FAST, VQ, codes)
 SEQUENCE_ONLY_FIELDS = {"mask_rule", "visual_cot", "future_offset", "seed"}
 
-# ablation -> variant -> (model, decoder, the paper's row name)
+# decoding -> (decoder, the policy options it sets on top of the cell's steps). The four plain names decode with
+# each decoder's defaults (AR and Jacobi greedy; JD3P and ID at temperature 1, the ``paper`` variant: literal
+# schedule, max-probability confidence, slots after EOA frozen), as the decoding ablation always has. The others
+# are the matched settings of ``decoding_matched``: greedy JD3P at 24 / 48 / T steps (T = the generated window's
+# length, ``steps=window``) under either schedule, sampled AR, greedy ID.
+DECODINGS: dict[str, tuple[str, dict[str, Any]]] = {
+    "ar": ("ar", {}), "jacobi": ("jacobi", {}), "id": ("id", {}), "jd3p": ("jd3p", {}),
+    "ar-t1": ("ar", {"temperature": 1.0}),
+    "id-greedy": ("id", {"temperature": 0.0}),
+    **{f"jd3p-greedy-{n}-{sched}": ("jd3p", {"temperature": 0.0, "steps": n, "schedule": sched})
+       for sched in ("literal", "release") for n in (24, 48, "window")},
+}
+
+# ablation -> variant -> (model, decoding, the paper's row name)
 ABLATIONS: dict[str, dict[str, tuple[str, str, str]]] = {
     "attention": {"causal": ("causal", "jd3p", "Causal"),
                   "bidirectional": ("bidirectional", "jd3p", "Bidirectional"),
-                  "hybrid": ("hybrid", "jd3p", "Hybrid")},
+                  "hybrid": ("hybrid", "jd3p", "Hybrid"),
+                  "released": ("released", "jd3p", "")},
     "visual_cot": {"null": ("actions_only", "jd3p", "Null"),
                    "current_image": ("current_image", "jd3p", "Current Image"),
                    "future_image": ("hybrid", "jd3p", "Future Image"),
                    "future_image_k20": ("future_k20", "jd3p", "")},
     "decoding": {"ar": ("causal", "ar", "AR"), "jacobi": ("causal", "jacobi", "Jacobi"),
                  "id": ("hybrid", "id", "ID"), "jd3p": ("hybrid", "jd3p", "JD3P")},
+    # every decoder on ONE model (causal: AR needs it, and JD3P's 45.3% vs AR's 68.8% was measured on it) under
+    # matched settings, each paired with greedy AR
+    "decoding_matched": {
+        "ar": ("causal", "ar", "AR"), "ar_t1": ("causal", "ar-t1", ""), "jd3p_t1": ("causal", "jd3p", ""),
+        **{f"jd3p_greedy_{n}_{sched}": ("causal", f"jd3p-greedy-{n}-{sched}", "")
+           for sched in ("literal", "release") for n in (24, 48, "window")},
+        "id_greedy": ("causal", "id-greedy", "")},
 }
-DEFAULT_VARIANTS = {"attention": ["causal", "bidirectional", "hybrid"], "visual_cot": ["null", "future_image"],
-                    "decoding": ["ar", "jacobi", "id", "jd3p"]}
+DEFAULT_VARIANTS = {"attention": ["causal", "bidirectional", "hybrid", "released"],
+                    "visual_cot": ["null", "future_image"], "decoding": ["ar", "jacobi", "id", "jd3p"],
+                    "decoding_matched": list(ABLATIONS["decoding_matched"])}
+# the ablations a config runs when it names none (decoding_matched is asked for by name, as the presets do)
+PAPER_ABLATIONS = ("attention", "visual_cot", "decoding")
 # the paper's own choice in each ablation: every other variant is compared with it (B = this, A = the other)
-PAPER_CHOICE = {"attention": "hybrid", "visual_cot": "future_image", "decoding": "jd3p"}
-# baselines evaluated on the same episodes and added to every table (A in a pair with each variant)
-BASELINES = {"midpoint": "vla_bench.adapters.udvla.train_report:MidpointPolicy"}  # the chunk of an invalid FAST decode
+PAPER_CHOICE = {"attention": "hybrid", "visual_cot": "future_image", "decoding": "jd3p", "decoding_matched": "ar"}
+# ablations whose pairs are all against one reference variant, which is A (B - A > 0: B beats the reference);
+# the others pair every two variants
+PAIRED_AGAINST = {"decoding_matched": "ar"}
+# baselines evaluated on the same episodes and added to every table (A in a pair with each variant): name ->
+# (policy, what its options come from: "checkpoint" = the seed's last model, "data" = the recording, "" = none).
+# midpoint is the chunk of an invalid FAST decode; the others are the floors of `vla-bench list`.
+BASELINES: dict[str, tuple[str, str]] = {
+    "midpoint": ("vla_bench.adapters.udvla.train_report:MidpointPolicy", "checkpoint"),
+    "constant": ("constant", "data"), "mean-trajectory": ("mean-trajectory", "data"),
+    "random": ("random", ""), "zero": ("zero", ""),
+}
 REFERENCE_FILES = {"attention": "ablation_attention.csv", "visual_cot": "ablation_visual_cot.csv"}
 # the same numbers (CALVIN ABCD->D avg. len.), used when results/reference/ is not beside the package
 PAPER_AVG_LEN = {"attention": {"Causal": 4.04, "Bidirectional": 4.32, "Hybrid": 4.64},
@@ -63,11 +99,28 @@ PRESETS: dict[str, dict[str, Any]] = {
         "train": {"hidden_size": 96, "intermediate_size": 288, "layers": 4, "heads": 4, "kv_heads": 2,
                   "steps": 1500, "batch_size": 16, "checkpoint_every": 250, "holdout_episodes": 0},
         "seeds": [0, 1],
-        "ablations": {"attention": ["causal", "bidirectional", "hybrid"], "visual_cot": ["null", "future_image"],
-                      "decoding": ["ar", "jacobi", "id", "jd3p"]},
+        "ablations": {"attention": ["causal", "bidirectional", "hybrid", "released"],
+                      "visual_cot": ["null", "future_image"], "decoding": ["ar", "jacobi", "id", "jd3p"],
+                      "decoding_matched": list(ABLATIONS["decoding_matched"])},
         "eval": {"suite": "calvin", "split": "D_D", "suite_options": {"chain_length": 1}, "tasks": CALVIN_ARTICULATED,
                  "episodes_per_task": 4, "workers": 1, "steps": 24, "id_steps": [24, 12]},
-        "speed_calls": 12, "threads": 1,
+        "speed_calls": 12, "threads": 1, "l1_samples": 24,
+    },
+    # ``--preset heldout``: the attention and visual-CoT models of ``medium`` (``--set models_dir=...``: no
+    # retraining) on the protocol of docs/training.md: CALVIN sequences 10..13 of each task, which the
+    # train-demo recording (0..9) does not hold, so the runner refuses a recorded one, beside every floor
+    "heldout": {
+        "train_config": "docs/train-demo.yaml",
+        "train": {"hidden_size": 96, "intermediate_size": 288, "layers": 4, "heads": 4, "kv_heads": 2,
+                  "steps": 1500, "batch_size": 16, "checkpoint_every": 250, "holdout_episodes": 0},
+        "seeds": [0, 1],
+        "ablations": {"attention": ["causal", "bidirectional", "hybrid", "released"],
+                      "visual_cot": ["null", "future_image"]},
+        "eval": {"suite": "calvin", "split": "D_D", "suite_options": {"chain_length": 1}, "tasks": CALVIN_ARTICULATED,
+                 "episodes_per_task": None, "episode_range_per_task": "10:14", "allow_train_episodes": False,
+                 "workers": 1, "steps": 24, "id_steps": [24, 12]},
+        "baselines": ["midpoint", "constant", "mean-trajectory", "random", "zero"],
+        "speed_calls": 0, "threads": 1,
     },
     "small": {
         "train_config": "docs/train-demo.yaml",
@@ -114,10 +167,18 @@ class AblateConfig:
     train_config: str | None = None              # base TrainConfig YAML (e.g. docs/train-demo.yaml)
     train: dict[str, Any] = field(default_factory=dict)  # overrides of the base config (same for every variant)
     seeds: list[int] = field(default_factory=lambda: [0])
-    ablations: dict[str, list[str]] = field(default_factory=lambda: {k: list(v) for k, v in DEFAULT_VARIANTS.items()})
+    ablations: dict[str, list[str]] = field(default_factory=lambda: {k: list(DEFAULT_VARIANTS[k])
+                                                                     for k in PAPER_ABLATIONS})
     eval: EvalSelection = field(default_factory=EvalSelection)
     speed_calls: int = 6               # decoding calls timed per cell (same dataset observations for every cell)
     baselines: list[str] = field(default_factory=lambda: ["midpoint"])  # see BASELINES ([] for none)
+    # where the trained models are (default OUT/models; their shared prep beside it, in ../shared): another run's
+    # folder reuses its models, e.g. to evaluate them on other episodes into another OUT without retraining
+    models_dir: str | None = None
+    # action-chunk L1 per cell: on l1_samples frames of this recording (held-out frames: episodes the models were
+    # not trained on; default the training dataset, reported as such), 0 = not measured
+    l1_data: str | None = None
+    l1_samples: int = 0
     # the seed of the shared prep (normaliser, FAST, VQ): fixed, so that one process per seed into the same
     # ``out`` (``--set seeds=1``) prepares, or reuses, the very same tokens
     prep_seed: int = 0
@@ -200,7 +261,7 @@ class AblateConfig:
             data["seeds"] = [s for s in str(data["seeds"]).split(",") if s]
         if "seeds" in data:
             data["seeds"] = [_int(s, "seeds") for s in data["seeds"]]
-        for k in ("speed_calls", "threads", "prep_seed"):
+        for k in ("speed_calls", "threads", "prep_seed", "l1_samples"):
             if k in data:
                 data[k] = _int(data[k], k)
         if isinstance(data.get("ablations"), list):  # just names: their default variants
@@ -240,6 +301,10 @@ class AblateConfig:
                                         f"{', '.join(ABLATIONS[a])}")
             if len(set(variants)) != len(variants):
                 raise VlaBenchError(f"ablate: ablation {a!r} lists a variant twice")
+        if self.l1_data and not (Path(self.l1_data) / "meta" / "info.json").exists():
+            raise VlaBenchError(f"ablate: l1_data {self.l1_data} is missing or incomplete (no meta/info.json)")
+        if self.l1_samples < 0:
+            raise VlaBenchError("ablate: l1_samples must be >= 0")
         bad = [b for b in self.baselines if b not in BASELINES]
         if bad:
             raise VlaBenchError(f"ablate: unknown baseline {bad[0]!r}; choose from {', '.join(BASELINES)}")
@@ -292,8 +357,13 @@ def _int(v, name: str) -> int:
 @dataclass(frozen=True)
 class Cell:
     model: str
-    decoder: str
+    decoder: str   # a decoding of ``DECODINGS``: the decoder's name, or a decoder under matched settings
     seed: int
+
+    @property
+    def decoder_kind(self) -> str:
+        """ar, jacobi, id or jd3p."""
+        return DECODINGS[self.decoder][0]
 
     @property
     def run_name(self) -> str:
@@ -317,15 +387,23 @@ def plan(cfg: AblateConfig) -> list[Cell]:
                 c = Cell(model, dec, seed)
                 if c not in own:
                     own.append(c)
-        cells += [c for c in own if c.decoder != "jacobi"] + [c for c in own if c.decoder == "jacobi"]
+        cells += [c for c in own if c.decoder_kind != "jacobi"] + [c for c in own if c.decoder_kind == "jacobi"]
     return cells
 
 
-def policy_options(cfg: AblateConfig, model_dir: Path, decoder: str) -> dict[str, Any]:
+def policy_options(cfg: AblateConfig, model_dir: Path, decoding: str) -> dict[str, Any]:
+    """The udvla options of one cell: the decoding's decoder and settings (``DECODINGS``) over the run's steps."""
+    decoder, settings = DECODINGS[decoding]
     opts: dict[str, Any] = {**cfg.eval.policy_args, "checkpoint": str(model_dir), "decoder": decoder}
     if decoder == "jd3p":
         opts["steps"] = cfg.eval.steps
     elif decoder == "id":
         img, act = cfg.eval.id_steps or [cfg.eval.steps, max(1, cfg.eval.steps // 2)]
         opts["image_steps"], opts["action_steps"] = int(img), int(act)
-    return opts
+    return {**opts, **settings}
+
+
+def baseline_options(cfg: AblateConfig, name: str, model_dir: Path) -> tuple[str, dict[str, Any]]:
+    policy, source = BASELINES[name]
+    opts = {"checkpoint": {"checkpoint": str(model_dir)}, "data": {"data": cfg.dataset}, "": {}}[source]
+    return policy, opts

@@ -10,8 +10,8 @@ from typing import Any
 
 from vla_bench.types import VlaBenchError
 from vla_bench.adapters.udvla.ablate_config import (
-    ABLATIONS, BASELINES, DEFAULT_VARIANTS, MODELS, PAPER_AVG_LEN, PAPER_CHOICE, REFERENCE_FILES, REPO_ROOT, AblateConfig,
-    Cell,
+    ABLATIONS, BASELINES, DECODINGS, DEFAULT_VARIANTS, MODELS, PAIRED_AGAINST, PAPER_AVG_LEN, PAPER_CHOICE,
+    REFERENCE_FILES, REPO_ROOT, AblateConfig, Cell,
 )
 
 
@@ -20,6 +20,8 @@ from vla_bench.adapters.udvla.ablate_config import (
 
 def reference_rows(ablation: str) -> dict[str, dict[str, str]]:
     """The paper's rows of one ablation table, by the paper's row name."""
+    if ablation not in REFERENCE_FILES and ablation != "decoding":
+        return {}
     if ablation == "decoding":
         from vla_bench.report import reference_path
 
@@ -51,51 +53,14 @@ def ablation_report(cfg: AblateConfig, ablation: str, out: Path) -> dict[str, An
     for seed in cfg.seeds:
         runs = {}
         for v in variants:
-            model, dec, paper_name = ABLATIONS[ablation][v]
-            cell = Cell(model, dec, seed)
-            run_dir = out / "runs" / cell.run_name
-            row: dict[str, Any] = {"ablation": ablation, "variant": v, "seed": seed, "model": model, "decoder": dec,
-                                   "train": MODELS[model], "run": str(run_dir), "paper_row": paper_name or None}
-            ref = refs.get(paper_name) if paper_name else None
-            if ref:
-                row["paper_avg_len"] = float(ref["avg_len"])
-                if ablation == "decoding":
-                    row["paper_tokens_per_s"] = float(ref["tokens_per_s"])
-                    row["paper_speedup"] = float(ref["speedup"])
-            mj = out / "models" / cell.model_dir_name / "udvla.json"
-            if mj.exists():
-                tc = json.loads(mj.read_text())["policy"]["train_config"]
-                row["trained_mask"] = tc.get("mask_rule")
-                row["trained_visual_cot"] = tc.get("visual_cot", True)
-                row["future_offset"] = tc.get("future_offset")
-                row["trained_steps"] = json.loads(mj.read_text())["policy"].get("trained_steps")
-            ts = out / "models" / cell.model_dir_name / "train_summary.json"
-            if ts.exists():
-                s = json.loads(ts.read_text())
-                row["loss_last50"] = s.get("loss_last50")
-                row["sequence_tokens"] = s.get("sequence_tokens")
-                row["gen_window"] = s.get("gen_window")
-            sp = out / "speed" / f"{cell.run_name}.json"
-            if sp.exists():
-                row["speed"] = json.loads(sp.read_text())
-            if (run_dir / "manifest.json").exists() and (run_dir / "episodes.jsonl").exists():
-                run = load_runs([run_dir])[0]
+            row, run = _variant_row(cfg, ablation, v, seed, out, refs)
+            if run is not None:
                 runs[v] = run
-                r = success_rate(run.results)
-                row.update({"n": r.n, "successes": r.k, "rate": r.value if r.n else None, "ci95": list(r.ci),
-                            "errors": sum(e.error is not None for e in run.results)})
-                b = _built(run)
-                row["decode_mask"] = "causal" if dec in ("ar", "jacobi") else b.get("mask")
-                row["decode_visual_cot"] = b.get("visual_cot")
-                row["decode_steps"] = b.get("steps") if dec == "jd3p" else (b.get("id_steps") if dec == "id" else None)
-                row["decoding"] = b.get("decoding")  # temperature, schedule, confidence, after_eoa (None: older run)
-            else:
-                row.update({"n": 0, "successes": 0, "rate": None, "ci95": None, "pending": True})
             rows.append(row)
         for bname in cfg.baselines:
             run_dir = out / "runs" / f"{bname}-s{seed}"
             row = {"ablation": ablation, "variant": f"baseline:{bname}", "seed": seed, "model": None,
-                   "decoder": None, "policy": BASELINES[bname], "run": str(run_dir), "baseline": True}
+                   "decoder": None, "policy": BASELINES[bname][0], "run": str(run_dir), "baseline": True}
             if (run_dir / "manifest.json").exists() and (run_dir / "episodes.jsonl").exists():
                 brun = load_runs([run_dir])[0]
                 r = success_rate(brun.results)
@@ -113,9 +78,15 @@ def ablation_report(cfg: AblateConfig, ablation: str, out: Path) -> dict[str, An
                 row.update({"n": 0, "successes": 0, "rate": None, "ci95": None, "pending": True})
             rows.append(row)
         names = [v for v in variants if v in runs]
+        ref_arm = PAIRED_AGAINST.get(ablation)
         for i, va in enumerate(names):
             for vb in names[i + 1:]:
-                a, b = (va, vb) if vb == choice or va != choice else (vb, va)  # B = the paper's choice
+                if ref_arm is not None:  # only against the reference, which is A
+                    if ref_arm not in (va, vb):
+                        continue
+                    a, b = (va, vb) if va == ref_arm else (vb, va)
+                else:
+                    a, b = (va, vb) if vb == choice or va != choice else (vb, va)  # B = the paper's choice
                 try:
                     c = compare_runs(runs[a], runs[b])
                 except VlaBenchError as exc:
@@ -131,6 +102,60 @@ def ablation_report(cfg: AblateConfig, ablation: str, out: Path) -> dict[str, An
             "config": {"dataset": cfg.dataset, "train_config": cfg.train_config, "train": cfg.train,
                        "eval": dataclasses.asdict(cfg.eval), "speed_calls": cfg.speed_calls, "threads": cfg.threads},
             "paper_ordering_worst_to_best": [v for v in DEFAULT_VARIANTS[ablation] if v in variants]}
+
+
+def _variant_row(cfg: AblateConfig, ablation: str, v: str, seed: int, out: Path, refs: dict) -> tuple[dict, Any]:
+    """One variant's row for one seed (model, decoding settings, speed, L1, success) and its run (None: pending)."""
+    from vla_bench.metrics import success_rate
+    from vla_bench.report import load_runs
+
+    model, dec, paper_name = ABLATIONS[ablation][v]
+    cell = Cell(model, dec, seed)
+    run_dir = out / "runs" / cell.run_name
+    row: dict[str, Any] = {"ablation": ablation, "variant": v, "seed": seed, "model": model, "decoder": dec,
+                           "train": MODELS[model], "run": str(run_dir), "paper_row": paper_name or None}
+    ref = refs.get(paper_name) if paper_name else None
+    if ref:
+        row["paper_avg_len"] = float(ref["avg_len"])
+        if "tokens_per_s" in ref:
+            row["paper_tokens_per_s"] = float(ref["tokens_per_s"])
+            row["paper_speedup"] = float(ref["speedup"])
+    models = Path(cfg.models_dir) if cfg.models_dir else out / "models"
+    mj = models / cell.model_dir_name / "udvla.json"
+    if mj.exists():
+        tc = json.loads(mj.read_text())["policy"]["train_config"]
+        row["trained_mask"] = tc.get("mask_rule")
+        row["trained_visual_cot"] = tc.get("visual_cot", True)
+        row["future_offset"] = tc.get("future_offset")
+        row["trained_steps"] = json.loads(mj.read_text())["policy"].get("trained_steps")
+    ts = models / cell.model_dir_name / "train_summary.json"
+    if ts.exists():
+        s = json.loads(ts.read_text())
+        row["loss_last50"] = s.get("loss_last50")
+        row["sequence_tokens"] = s.get("sequence_tokens")
+        row["gen_window"] = s.get("gen_window")
+    sp = out / "speed" / f"{cell.run_name}.json"
+    if sp.exists():
+        row["speed"] = json.loads(sp.read_text())
+    l1 = out / "l1" / f"{cell.run_name}.json"
+    if l1.exists():
+        row["l1"] = json.loads(l1.read_text())
+    if (run_dir / "manifest.json").exists() and (run_dir / "episodes.jsonl").exists():
+        run = load_runs([run_dir])[0]
+        r = success_rate(run.results)
+        row.update({"n": r.n, "successes": r.k, "rate": r.value if r.n else None, "ci95": list(r.ci),
+                    "errors": sum(e.error is not None for e in run.results)})
+        b = _built(run)
+        kind = DECODINGS[dec][0]
+        row["decode_mask"] = "causal" if kind in ("ar", "jacobi") else b.get("mask")
+        row["decode_visual_cot"] = b.get("visual_cot")
+        row["decode_steps"] = b.get("steps") if kind == "jd3p" else (b.get("id_steps") if kind == "id"
+                                                                       else None)
+        row["decoding"] = b.get("decoding")  # temperature, schedule, confidence, after_eoa (None: older run)
+    else:
+        run = None
+        row.update({"n": 0, "successes": 0, "rate": None, "ci95": None, "pending": True})
+    return row, run
 
 
 def _pooled(cfg: AblateConfig, variants: list[str], results: dict[str, list], shared: dict) -> dict[str, Any] | None:
@@ -168,7 +193,26 @@ def _ci(ci) -> str:
 
 
 TITLES = {"attention": "Attention mask (paper Table 5)", "visual_cot": "Visual chain of thought (paper Table 6)",
-          "decoding": "Decoding (paper Table 7)"}
+          "decoding": "Decoding (paper Table 7)",
+          "decoding_matched": "Decoding under matched settings (one model, each decoder paired with greedy AR)"}
+NOTES = {"attention": "`released` is the release's block mask (`build_blockwise_attn_mask`: current views, future "
+                      "views and actions one bidirectional block), with which the paper's 4.64 was measured; "
+                      "`hybrid` is the mask its text describes (`token_level`).",
+         "decoding_matched": "All on the causal model: only the decoding settings differ. B - A > 0: the arm beats "
+                             "greedy AR."}
+
+
+def settings(r: dict[str, Any]) -> str:
+    """A decoder row's settings: temperature, and for JD3P / ID the schedule, confidence, EOA rule and steps."""
+    d = r.get("decoding") or {}
+    if not d:
+        return "–"
+    t = f"t={d['temperature']:g}"
+    if d.get("schedule") is None:  # AR, Jacobi: left to right, stop at EOA
+        return f"{t}, left to right"
+    steps = r.get("decode_steps")
+    steps = "+".join(str(x) for x in steps) if isinstance(steps, (list, tuple)) else steps
+    return f"{t}, {d['schedule']}, conf {d['confidence']}, EOA {d['after_eoa']}, {steps} steps"
 
 
 def report_markdown(rep: dict[str, Any]) -> str:
@@ -179,30 +223,38 @@ def report_markdown(rep: dict[str, Any]) -> str:
              f"{ev.get('episodes_per_task') or '-'} episodes per task of "
              f"{', '.join(ev.get('tasks') or ['all tasks'])}; JD3P {ev['steps']} steps. Success: the episode's "
              "success (with chain_length=1: the first subtask), Wilson 95% interval. Paper: CALVIN ABCD->D avg. "
-             "len. (8B model), not comparable in scale, only in ordering.", ""]
-    head = ["variant", "seed", "model (trained mask, visual CoT)", "decoder (decode mask)", "success", "95% CI",
-            "n", "calls/s", "forwards/call", "FAST valid", "paper avg. len."]
+             "len. (8B model), not comparable in scale, only in ordering."]
+    lines += [NOTES[a]] if a in NOTES else []
+    if any(r.get("l1") for r in rep["rows"]):
+        l1 = next(r["l1"] for r in rep["rows"] if r.get("l1"))
+        lines.append(f"Action L1: normalised, arm dimensions, on the same {l1['frames']} frames of "
+                     f"{'held-out episodes' if l1['held_out'] else 'the training recording'} ({l1['data']}) for "
+                     f"every decoder; the training data's mean chunk scores {l1['mean_chunk_l1']:.3f} there.")
+    lines.append("")
+    head = ["variant", "seed", "model (trained mask, visual CoT)", "decoder (decode mask)", "settings", "success",
+            "95% CI", "n", "calls/s", "forwards/call", "FAST valid", "action L1", "paper avg. len."]
     if a == "decoding":
         head.append("paper tokens/s")
     lines += ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
     for r in rep["rows"]:
         sp = r.get("speed") or {}
         if r.get("baseline"):
-            cells = [r["variant"], str(r["seed"]), f"`{r['policy'].split(':')[-1]}` (constant chunk)", "–",
+            cells = [r["variant"], str(r["seed"]), f"`{r['policy'].split(':')[-1]}` (floor)", "–", "–",
                      "pending" if r.get("pending") else f"{_pct(r['rate'])} ({r['successes']}/{r['n']})",
-                     _ci(r.get("ci95")), str(r["n"]), "–", "–", "–", "–"] + (["–"] if a == "decoding" else [])
+                     _ci(r.get("ci95")), str(r["n"]), "–", "–", "–", "–", "–"] + (["–"] if a == "decoding" else [])
             lines.append("| " + " | ".join(cells) + " |")
             continue
         model = f"{r['model']} ({r.get('trained_mask', '?')}, {'yes' if r.get('trained_visual_cot', True) else 'no'}"
         if r.get("future_offset") is not None and r.get("trained_visual_cot", True):
             model += f", +{r['future_offset']}"
         model += ")"
-        cells = [r["variant"], str(r["seed"]), model, f"{r['decoder']} ({r.get('decode_mask', '?')})",
+        cells = [r["variant"], str(r["seed"]), model, f"{r['decoder']} ({r.get('decode_mask', '?')})", settings(r),
                  "pending" if r.get("pending") else f"{_pct(r['rate'])} ({r['successes']}/{r['n']})",
                  _ci(r.get("ci95")), str(r["n"]),
                  f"{sp['calls_per_s']:.2f}" if sp.get("calls_per_s") else "–",
                  f"{sp['forwards_per_call']:.1f}" if sp.get("forwards_per_call") else "–",
                  f"{sp['fast_decodes'] - sp['fast_fallbacks']}/{sp['fast_decodes']}" if sp.get("fast_decodes") else "–",
+                 f"{r['l1']['action_l1']:.3f}" if r.get("l1") else "–",
                  f"{r['paper_avg_len']:.2f}" if r.get("paper_avg_len") is not None else "–"]
         if a == "decoding":
             cells.append(f"{r['paper_tokens_per_s']:.1f}" if r.get("paper_tokens_per_s") is not None else "–")

@@ -233,7 +233,14 @@ class UDVLAPolicy(BasePolicy):
         elif self.kind == "tiny" and len(self.layout.views) != len(s.views):
             self._build_tiny(len(s.views), self._action_len_opt)
         tiny = self.kind == "tiny"
-        self.steps = int(self._steps_opt or (TINY_STEPS if tiny else s.steps))
+        if str(self._steps_opt) == "window":  # T = the generated window's length (one slot per step at most)
+            self.steps = self.layout.gen_len
+        else:
+            try:
+                self.steps = int(self._steps_opt or (TINY_STEPS if tiny else s.steps))
+            except ValueError:
+                raise VlaBenchError(f"udvla: steps must be a whole number or 'window' (the generated window's "
+                                    f"length), got {self._steps_opt!r}") from None
         if tiny:
             img, act = self.steps, max(1, round(self.steps * s.id_action_steps / s.id_image_steps))
         else:
