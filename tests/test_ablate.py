@@ -343,6 +343,10 @@ def test_decoding_matched_run_pairs_against_ar(tmp_path, toy_data):
     assert {(p["a"], p["b"]) for p in rep["paired"]} == {("baseline:constant", "causal"), ("baseline:zero", "causal")}
     with pytest.raises(VlaBenchError, match="l1_data"):
         _cfg(toy_data, tmp_path, l1_data=str(tmp_path / "none"))
+    from vla_bench.adapters.udvla.policy import UDVLAPolicy
+
+    with pytest.raises(VlaBenchError, match="steps must be a whole number or 'window'"):
+        UDVLAPolicy(checkpoint=str(out / "models" / "causal-s0"), steps="many")
 
 
 @pytest.mark.calvin
