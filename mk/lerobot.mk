@@ -48,15 +48,15 @@ test-lerobot: $(LEROBOT_VENV)/.stamp $(if $(wildcard $(or $(VENV),.venv)/.stamp-
 # runs that exists and one report over them all. Each stage resumes: lerobot-train from checkpoints/last (--resume),
 # eval from its episodes.jsonl, and compare/report are recomputed (seconds).
 # Full size: LeRobot's ACT with a smaller transformer (dim 256, feed-forward 1024; ResNet-18 kept, from scratch: no
-# ImageNet download here), batch 8, chunk 50, 1400 steps: about 50-60 min on 2 idle cores (4.3 CPU-s/step measured;
-# docs/lerobot.md).
+# ImageNet download here), batch 8, chunk 50, 3000 steps (2.3 epochs of the 10332 frames): 34 min on 2 cores
+# (lerobot-train's updt_s 0.66 s/step on average; docs/lerobot.md, BENCHMARKS.md).
 LEROBOT_DIR ?= results/lerobot-libero
 LEROBOT_RUN ?= act
-LEROBOT_STEPS ?= 1400
+LEROBOT_STEPS ?= 3000
 LEROBOT_BATCH ?= 8
 LEROBOT_CHUNK ?= 50
 LEROBOT_ACTION_STEPS ?= $(LEROBOT_CHUNK)
-LEROBOT_SAVE_FREQ ?= 350
+LEROBOT_SAVE_FREQ ?= 500
 LEROBOT_DATA_WORKERS ?= 1
 LEROBOT_BACKBONE ?= null
 LEROBOT_POLICY_ARGS ?= --policy.dim_model=256 --policy.dim_feedforward=1024
