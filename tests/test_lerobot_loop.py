@@ -485,3 +485,42 @@ def test_make_lerobot_demo_records_trains_evaluates_compares_and_resumes(tmp_pat
     assert r.returncode == 0, log[-6000:]
     assert "lerobot-train: done (4 steps" in log and "lerobot-train --" not in log, log[-3000:]
     assert ((act / "episodes.jsonl").read_bytes(), (model / "model.safetensors").stat().st_mtime_ns) == before
+
+
+@pytest.mark.calvin
+@pytest.mark.slow
+def test_make_lerobot_demo_calvin_in_miniature(tmp_path):
+    """`make lerobot-demo-calvin`: the CALVIN recipe's recording (one sequence of one task), a tiny ACT, evaluated on
+    the next (held-out) sequence beside the floors of `make train-demo-floors` that exist, compared and reported."""
+    pytest.importorskip("pybullet")
+    demo = tmp_path / "demo"
+    args = {"TRAIN_DIR": str(demo), "TRAIN_TASKS": "open_drawer", "TRAIN_PER_TASK": "1", "TRAIN_EVAL_PER_TASK": "1",
+            "LEROBOT_CALVIN_DIR": str(tmp_path / "lerobot"), "LEROBOT_CALVIN_STEPS": "2", "LEROBOT_CALVIN_CHUNK": "10",
+            "LEROBOT_BATCH": "4", "LEROBOT_SAVE_FREQ": "2", "LEROBOT_DATA_WORKERS": "0", "LEROBOT_POLICY_ARGS": DEMO_TINY}
+
+    def make(target: str) -> subprocess.CompletedProcess:
+        return subprocess.run(["make", "--no-print-directory", "-C", str(REPO), target,
+                               *(f"{k}={v}" for k, v in args.items())], capture_output=True, text=True,
+                              env={**lr_env(tmp_path), "PYTHONWARNINGS": "ignore"}, timeout=900)
+
+    r = make("train-demo-record")
+    assert r.returncode == 0, r.stdout[-3000:] + r.stderr[-3000:]
+    # one floor beside it, as train-demo-floors leaves it (only zero: the others are named and left out)
+    floor = subprocess.run([sys.executable, "-m", "vla_bench.cli", "eval", "--suite", "calvin", "--split", "D_D",
+                            "--suite-arg", "chain_length=1", "--task", "open_drawer", "--episode-range-per-task", "1:2",
+                            "--workers", "1", "--results-dir", str(demo / "eval"), "--no-report", "--no-progress",
+                            "--policy", "zero", "--run-name", "zero"], capture_output=True, text=True, cwd=REPO,
+                           timeout=600)
+    assert floor.returncode == 0, floor.stderr[-3000:]
+    r = make("lerobot-demo-calvin")
+    log = r.stdout + r.stderr
+    assert r.returncode == 0, log[-6000:]
+    model = tmp_path / "lerobot" / "train" / "checkpoints" / "000002" / "pretrained_model"
+    cfg = json.loads((model / "config.json").read_text())
+    assert cfg["chunk_size"] == 10 and set(cfg["input_features"]) == {
+        "observation.images.rgb_static", "observation.images.rgb_gripper", "observation.state"}
+    act = [json.loads(x) for x in (demo / "eval" / "act" / "episodes.jsonl").read_text().splitlines() if x.strip()]
+    zero = [json.loads(x) for x in (demo / "eval" / "zero" / "episodes.jsonl").read_text().splitlines() if x.strip()]
+    assert len(act) == 1 and act[0]["error"] is None and act[0]["episode_id"] == zero[0]["episode_id"]
+    assert "McNemar" in (tmp_path / "lerobot" / "compare" / "zero" / "compare.md").read_text()
+    assert "no run" in log and "| act " in (tmp_path / "lerobot" / "report" / "report.md").read_text()
