@@ -93,17 +93,19 @@ CALVIN_ARTICULATED = ["open_drawer", "close_drawer", "move_slider_left", "move_s
 # ``--preset medium``: the run of benchmarks/ABLATIONS.md sized to the issue's budget (3 h on 2 cores, one process
 # per seed: ``make ablate``): 1500 steps (train-demo's model learned valid FAST by 2500; 400 did not), hidden 96
 # (0.55 s/step on one core with the other busy, 0.72 at hidden 128), 2 seeds, 4 episodes per task (32 per cell).
-PRESETS: dict[str, dict[str, Any]] = {
+_MEDIUM_TRAIN = {"hidden_size": 96, "intermediate_size": 288, "layers": 4, "heads": 4, "kv_heads": 2, "steps": 1500,
+                 "batch_size": 16, "checkpoint_every": 250, "holdout_episodes": 0}
+_CALVIN_EVAL = {"suite": "calvin", "split": "D_D", "suite_options": {"chain_length": 1}, "tasks": CALVIN_ARTICULATED,
+                "episodes_per_task": 4, "workers": 1, "steps": 24, "id_steps": [24, 12]}
+PRESETS: dict[str, dict[str, Any]] = {  # (deep-copied when used)
     "medium": {
         "train_config": "docs/train-demo.yaml",
-        "train": {"hidden_size": 96, "intermediate_size": 288, "layers": 4, "heads": 4, "kv_heads": 2,
-                  "steps": 1500, "batch_size": 16, "checkpoint_every": 250, "holdout_episodes": 0},
+        "train": _MEDIUM_TRAIN,
         "seeds": [0, 1],
         "ablations": {"attention": ["causal", "bidirectional", "hybrid", "released"],
                       "visual_cot": ["null", "future_image"], "decoding": ["ar", "jacobi", "id", "jd3p"],
                       "decoding_matched": list(ABLATIONS["decoding_matched"])},
-        "eval": {"suite": "calvin", "split": "D_D", "suite_options": {"chain_length": 1}, "tasks": CALVIN_ARTICULATED,
-                 "episodes_per_task": 4, "workers": 1, "steps": 24, "id_steps": [24, 12]},
+        "eval": _CALVIN_EVAL,
         "speed_calls": 12, "threads": 1, "l1_samples": 24,
     },
     # ``--preset heldout``: the attention and visual-CoT models of ``medium`` (``--set models_dir=...``: no
@@ -111,27 +113,22 @@ PRESETS: dict[str, dict[str, Any]] = {
     # train-demo recording (0..9) does not hold, so the runner refuses a recorded one, beside every floor
     "heldout": {
         "train_config": "docs/train-demo.yaml",
-        "train": {"hidden_size": 96, "intermediate_size": 288, "layers": 4, "heads": 4, "kv_heads": 2,
-                  "steps": 1500, "batch_size": 16, "checkpoint_every": 250, "holdout_episodes": 0},
+        "train": _MEDIUM_TRAIN,  # the same models: found trained in models_dir
         "seeds": [0, 1],
         "ablations": {"attention": ["causal", "bidirectional", "hybrid", "released"],
                       "visual_cot": ["null", "future_image"]},
-        "eval": {"suite": "calvin", "split": "D_D", "suite_options": {"chain_length": 1}, "tasks": CALVIN_ARTICULATED,
-                 "episodes_per_task": None, "episode_range_per_task": "10:14", "allow_train_episodes": False,
-                 "workers": 1, "steps": 24, "id_steps": [24, 12]},
+        "eval": {**_CALVIN_EVAL, "episodes_per_task": None, "episode_range_per_task": "10:14",
+                 "allow_train_episodes": False},
         "baselines": ["midpoint", "constant", "mean-trajectory", "random", "zero"],
         "speed_calls": 0, "threads": 1,
     },
     "small": {
         "train_config": "docs/train-demo.yaml",
-        "train": {"hidden_size": 96, "intermediate_size": 288, "layers": 4, "heads": 4, "kv_heads": 2,
-                  "steps": 400, "batch_size": 16, "warmup": 40, "vq_steps": 400, "checkpoint_every": 100,
-                  "holdout_episodes": 0},
+        "train": {**_MEDIUM_TRAIN, "steps": 400, "warmup": 40, "vq_steps": 400, "checkpoint_every": 100},
         "seeds": [0],
         "ablations": {"attention": ["causal", "bidirectional", "hybrid"], "visual_cot": ["null", "future_image"],
                       "decoding": ["ar", "jacobi", "id", "jd3p"]},
-        "eval": {"suite": "calvin", "split": "D_D", "suite_options": {"chain_length": 1}, "tasks": CALVIN_ARTICULATED,
-                 "episodes_per_task": 1, "workers": 1, "steps": 24, "id_steps": [24, 12]},
+        "eval": {**_CALVIN_EVAL, "episodes_per_task": 1},
         "speed_calls": 6, "threads": 1,
     },
 }
