@@ -329,6 +329,10 @@ def test_decoding_matched_run_pairs_against_ar(tmp_path, toy_data):
     assert len({r["l1"]["mean_chunk_l1"] for r in rows.values()}) == 1  # the same frames for every arm
     md = (out / "decoding_matched.md").read_text()
     assert f"t=0, release, conf max, EOA freeze, {win['gen_window']} steps" in md and "t=1, left to right" in md
+    from vla_bench.adapters.udvla.ablate_report import call_stats
+
+    most, eoa = call_stats(rows["ar"]["speed"])  # AR: one token per forward, EOA at a step, nothing after it
+    assert most == "1" and eoa.endswith("(0.0)") and f"| {most} | {eoa} |" in md
 
     # another OUT on the same models (models_dir): nothing retrained; the floors on the same episodes
     log = []

@@ -215,6 +215,18 @@ def settings(r: dict[str, Any]) -> str:
     return f"{t}, {d['schedule']}, conf {d['confidence']}, EOA {d['after_eoa']}, {steps} steps"
 
 
+def call_stats(sp: dict[str, Any]) -> tuple[str, str]:
+    """From the timed calls' decoding stats: the most tokens one step committed, and the mean step at which EOA
+    was committed with the mean number of tokens committed after it (discarded), as "step (after)"."""
+    calls = [c for c in sp.get("per_call") or [] if c.get("committed_per_step") is not None]
+    if not calls:
+        return "–", "–"
+    most = max(max(c["committed_per_step"], default=0) for c in calls)
+    eoa = [c["eoa_step"] for c in calls if c.get("eoa_step") is not None]
+    after = sum(c.get("after_eoa_commits") or 0 for c in calls) / len(calls)
+    return str(most), (f"{sum(eoa) / len(eoa):.1f} ({after:.1f})" if eoa else f"none ({after:.1f})")
+
+
 def report_markdown(rep: dict[str, Any]) -> str:
     a = rep["ablation"]
     ev = rep["config"]["eval"]
@@ -232,7 +244,8 @@ def report_markdown(rep: dict[str, Any]) -> str:
                      f"every decoder; the training data's mean chunk scores {l1['mean_chunk_l1']:.3f} there.")
     lines.append("")
     head = ["variant", "seed", "model (trained mask, visual CoT)", "decoder (decode mask)", "settings", "success",
-            "95% CI", "n", "calls/s", "forwards/call", "FAST valid", "action L1", "paper avg. len."]
+            "95% CI", "n", "calls/s", "forwards/call", "max tokens/step", "EOA step (after)", "FAST valid",
+            "action L1", "paper avg. len."]
     if a == "decoding":
         head.append("paper tokens/s")
     lines += ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
@@ -241,7 +254,8 @@ def report_markdown(rep: dict[str, Any]) -> str:
         if r.get("baseline"):
             cells = [r["variant"], str(r["seed"]), f"`{r['policy'].split(':')[-1]}` (floor)", "–", "–",
                      "pending" if r.get("pending") else f"{_pct(r['rate'])} ({r['successes']}/{r['n']})",
-                     _ci(r.get("ci95")), str(r["n"]), "–", "–", "–", "–", "–"] + (["–"] if a == "decoding" else [])
+                     _ci(r.get("ci95")), str(r["n"]), "–", "–", "–", "–", "–", "–", "–"]
+            cells += ["–"] if a == "decoding" else []
             lines.append("| " + " | ".join(cells) + " |")
             continue
         model = f"{r['model']} ({r.get('trained_mask', '?')}, {'yes' if r.get('trained_visual_cot', True) else 'no'}"
@@ -253,6 +267,7 @@ def report_markdown(rep: dict[str, Any]) -> str:
                  _ci(r.get("ci95")), str(r["n"]),
                  f"{sp['calls_per_s']:.2f}" if sp.get("calls_per_s") else "–",
                  f"{sp['forwards_per_call']:.1f}" if sp.get("forwards_per_call") else "–",
+                 *call_stats(sp),
                  f"{sp['fast_decodes'] - sp['fast_fallbacks']}/{sp['fast_decodes']}" if sp.get("fast_decodes") else "–",
                  f"{r['l1']['action_l1']:.3f}" if r.get("l1") else "–",
                  f"{r['paper_avg_len']:.2f}" if r.get("paper_avg_len") is not None else "–"]
