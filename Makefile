@@ -17,7 +17,7 @@ export VLA_BENCH_ASSETS ?= $(abspath ../shared/assets)
 endif
 
 .PRECIOUS: $(VENV)/.stamp-%
-.PHONY: eval test bench bench-decoding report install install-% system clean help train-demo train-demo-record train-demo-train train-demo-eval train-demo-floors ablate ablate-l1-data \
+.PHONY: eval test bench bench-decoding report install install-% system clean help train-demo train-demo-record train-demo-train train-demo-eval train-demo-floors ablate ablate-l1-data ablate-heldout \
 	train-demo-libero train-demo-libero-record train-demo-libero-train train-demo-libero-val train-demo-libero-eval train-demo-libero-select
 
 help:
@@ -255,4 +255,11 @@ ablate-l1-data: install-calvin assets-calvin
 ablate: install-all ablate-l1-data
 	@test -f $(ABLATE_DATA)/meta/info.json || { echo "no dataset at $(ABLATE_DATA): run make train-demo-record first"; exit 1; }
 	$(call ablate_seeds,$(ABLATE_PRESET),$(ABLATE_OUT),--set l1_data=$(ABLATE_L1_DATA))
-	$(if $(and $(filter 1,$(ABLATE_HELDOUT)),$(filter medium,$(ABLATE_PRESET))),$(call ablate_seeds,heldout,$(ABLATE_OUT)-heldout,--set models_dir=$(ABLATE_OUT)/models))
+	$(if $(and $(filter 1,$(ABLATE_HELDOUT)),$(filter medium,$(ABLATE_PRESET))),$(MAKE) --no-print-directory ablate-heldout)
+# --preset heldout alone, on the models in ABLATE_MODELS (trained there when missing), into ABLATE_OUT-heldout;
+# ABLATE_HELDOUT_ARGS e.g. '--set ablations=attention' (one ablation at a time fits a 3-hour session)
+ABLATE_MODELS ?= $(ABLATE_OUT)/models
+ABLATE_HELDOUT_ARGS ?=
+ablate-heldout: install-all
+	@test -f $(ABLATE_DATA)/meta/info.json || { echo "no dataset at $(ABLATE_DATA): run make train-demo-record first"; exit 1; }
+	$(call ablate_seeds,heldout,$(ABLATE_OUT)-heldout,--set models_dir=$(ABLATE_MODELS) $(ABLATE_HELDOUT_ARGS))
