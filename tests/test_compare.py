@@ -139,3 +139,26 @@ def test_cli_formats(tmp_path, capsys):
     doc = (out / "compare.html").read_text()
     assert "B: new vs A: old" in doc and "data:image/svg+xml;base64," in doc and 'id="report-data"' in doc
     assert (out / "compare.md").read_text().startswith("### Compare: B: new vs A: old")
+
+
+def test_compare_names_every_setting_the_two_policies_differ_in(tmp_path):
+    """Two real toy runs of one policy under different settings: the note and compare.json name exactly the
+    settings that differ (an arm should differ only in what is compared); different policies get no such note."""
+    from vla_bench.runner import EvalConfig, evaluate
+
+    def run(name, policy="vla_bench.testing:ToyExpert", **opts):
+        evaluate(EvalConfig(suite="vla_bench.testing:ToySuite", policy=policy, policy_options=opts, episodes=4,
+                            workers=0, run_name=name, results_dir=str(tmp_path), progress=False))
+        return tmp_path / name
+
+    a, b = run("a", chunk=1), run("b", chunk=2, fail_every=2)
+    c = compare.compare_paths(a, b)
+    diff = compare.policy_differences(c.a, c.b)
+    assert sorted(d.split(":")[0] for d in diff) == ["chunk", "fail_every"], diff
+    assert "chunk: A 1, B 2" in diff
+    note = next(n for n in compare.notes(c) if n.startswith("The policies differ"))
+    assert "2 setting(s)" in note and "fail_every" in note
+    assert json.loads(compare.to_json(c))["policy_differences"] == diff
+    same = compare.compare_paths(a, run("a2", chunk=1))
+    assert compare.policy_differences(same.a, same.b) == []
+    assert not any(n.startswith("The policies differ") for n in compare.notes(same))

@@ -84,9 +84,35 @@ class Comparison:
             "protocol_fingerprint": self.a.manifest.protocol_fingerprint,
             "episodes_compared": len(self.shared), "episodes_only_a": self.only_a, "episodes_only_b": self.only_b,
             "errors_in_compared": errs, "success": self.success, "chain": self.chain, "per_task": self.per_task,
-            "outcomes": self.outcomes,
+            "outcomes": self.outcomes, "policy_differences": policy_differences(self.a, self.b),
             "bootstrap": {"seed": BOOTSTRAP_SEED, "resamples": BOOTSTRAP_RESAMPLES},
         })
+
+
+def _flat(d: Any, prefix: str = "") -> dict[str, Any]:
+    if not isinstance(d, dict):
+        return {prefix: d}
+    out: dict[str, Any] = {}
+    for k, v in d.items():
+        out.update(_flat(v, f"{prefix}.{k}" if prefix else str(k)))
+    return out
+
+
+def policy_differences(a: Run, b: Run) -> list[str]:
+    """What the two runs' policies differ in, besides the episodes: the policy's name and every setting it was
+    run with (its options, and what the worker resolved them to), e.g. ``decoding.temperature: A 0.0, B 1.0``. A
+    comparison's arms should differ only in what is compared; this makes any other difference visible."""
+    def settings(run: Run) -> dict[str, Any]:
+        m = run.manifest
+        built = m.policy_built or {}
+        opts = {k: v for k, v in ((built.get("options") or (m.policy_config or {}).get("options") or {}).items())
+                if k != "resolved" and v is not None}
+        return {"policy": m.policy, **_flat(opts), **_flat((built.get("options") or {}).get("resolved") or {})}
+
+    sa, sb = settings(a), settings(b)
+    keys = [k for k in dict.fromkeys([*sa, *sb]) if sa.get(k) != sb.get(k)]
+    return [f"{k}: A {json.dumps(sa.get(k), default=str)[:60]}, B {json.dumps(sb.get(k), default=str)[:60]}"
+            for k in keys]
 
 
 def _protocol_diff(a: Manifest, b: Manifest) -> list[str]:
@@ -219,6 +245,11 @@ def notes(c: Comparison) -> list[str]:
            f"protocol fingerprint {c.a.manifest.protocol_fingerprint}.",
            f"{len(c.shared)} episodes finished by both runs are compared pairwise"
            + (f"; left out: {c.only_a} only in A, {c.only_b} only in B." if c.only_a or c.only_b else ".")]
+    diff = policy_differences(c.a, c.b)
+    if diff and c.a.manifest.policy == c.b.manifest.policy:  # one policy's two settings: say all it differs in
+        out.append(f"The policies differ in {len(diff)} setting(s): " + "; ".join(diff[:12])
+                   + (f"; and {len(diff) - 12} more (compare.json)" if len(diff) > 12 else "")
+                   + ". Arms of a comparison should differ only in what is compared.")
     ea = sum(x.error is not None for x, _ in c.shared)
     eb = sum(y.error is not None for _, y in c.shared)
     if ea or eb:
