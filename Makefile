@@ -23,7 +23,7 @@ endif
 help:
 	@echo "make eval [SUITE=calvin|libero|simpler] [POLICY=...] [EPISODES=3] [WORKERS=1] [ARGS='...']"
 	@echo "make test | make bench | make bench-decoding | make report [RUNS='results/...'] (results/report/report.html)"
-	@echo "make train-demo | make train-demo-libero | make ablate (docs/training.md, docs/ablations.md)"
+	@echo "make train-demo | make train-demo-libero | make ablate | make ablate-heldout (docs/training.md, docs/ablations.md)"
 	@echo "make test-lerobot | make lerobot-demo | make lerobot-demo-calvin (docs/lerobot.md)"
 
 # the LeRobot loop: .venv-lerobot, make install-lerobot / test-lerobot (docs/lerobot.md)
