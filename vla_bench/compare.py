@@ -109,20 +109,19 @@ def policy_differences(a: Run, b: Run) -> list[str]:
                 if k != "resolved" and v is not None}
         return {"policy": m.policy, **_flat(opts), **_flat((built.get("options") or {}).get("resolved") or {})}
 
-    sa, sb = settings(a), settings(b)
-    keys = [k for k in dict.fromkeys([*sa, *sb]) if sa.get(k) != sb.get(k)]
-    return [f"{k}: A {json.dumps(sa.get(k), default=str)[:60]}, B {json.dumps(sb.get(k), default=str)[:60]}"
-            for k in keys]
+    return _differences(settings(a), settings(b))
+
+
+def _differences(pa: dict[str, Any], pb: dict[str, Any], limit: int | None = None, width: int = 60) -> list[str]:
+    """``key: A value, B value`` for each key whose values differ, in first-seen order (at most ``limit``)."""
+    keys = [k for k in dict.fromkeys([*pa, *pb]) if pa.get(k) != pb.get(k)]
+    out = [f"{k}: A {json.dumps(pa.get(k), default=str)[:width]}, B {json.dumps(pb.get(k), default=str)[:width]}"
+           for k in keys[:limit]]
+    return out + ([f"... and {len(keys) - limit} more"] if limit is not None and len(keys) > limit else [])
 
 
 def _protocol_diff(a: Manifest, b: Manifest) -> list[str]:
-    pa, pb = a.protocol, b.protocol
-    keys = sorted(k for k in set(pa) | set(pb) if pa.get(k) != pb.get(k))
-    out = []
-    for k in keys[:8]:
-        va, vb = json.dumps(pa.get(k), default=str), json.dumps(pb.get(k), default=str)
-        out.append(f"{k}: A {va[:80]}, B {vb[:80]}")
-    return out + ([f"... and {len(keys) - 8} more"] if len(keys) > 8 else [])
+    return _differences(dict(sorted(a.protocol.items())), dict(sorted(b.protocol.items())), limit=8, width=80)
 
 
 def check_comparable(a: Run, b: Run) -> None:
