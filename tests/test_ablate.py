@@ -333,6 +333,9 @@ def test_decoding_matched_run_pairs_against_ar(tmp_path, toy_data):
 
     most, eoa = call_stats(rows["ar"]["speed"])  # AR: one token per forward, EOA at a step, nothing after it
     assert most == "1" and eoa.endswith("(0.0)") and f"| {most} | {eoa} |" in md
+    # the runs' own deviations are printed under the table (here: episodes of the models' recording)
+    assert rep["deviations"] and all(f"- {d}" in md for d in rep["deviations"])
+    assert any(d.startswith("in the training data") for d in rep["deviations"]), rep["deviations"]
 
     # another OUT on the same models (models_dir): nothing retrained; the floors on the same episodes
     log = []

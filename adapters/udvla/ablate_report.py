@@ -50,12 +50,14 @@ def ablation_report(cfg: AblateConfig, ablation: str, out: Path) -> dict[str, An
     rows, pairs = [], []
     shared: dict[tuple[str, str], list] = {}        # (A, B) -> each seed's paired episodes
     pooled_runs: dict[str, list] = {}               # variant -> each seed's results
+    deviations: dict[str, None] = {}                # every deviation the runs record, once, in order
     for seed in cfg.seeds:
         runs = {}
         for v in variants:
             row, run = _variant_row(cfg, ablation, v, seed, out, refs)
             if run is not None:
                 runs[v] = run
+                deviations.update(dict.fromkeys(run.manifest.deviations))
             rows.append(row)
         for bname in cfg.baselines:
             run_dir = out / "runs" / f"{bname}-s{seed}"
@@ -63,6 +65,7 @@ def ablation_report(cfg: AblateConfig, ablation: str, out: Path) -> dict[str, An
                    "decoder": None, "policy": BASELINES[bname][0], "run": str(run_dir), "baseline": True}
             if (run_dir / "manifest.json").exists() and (run_dir / "episodes.jsonl").exists():
                 brun = load_runs([run_dir])[0]
+                deviations.update(dict.fromkeys(brun.manifest.deviations))
                 r = success_rate(brun.results)
                 row.update({"n": r.n, "successes": r.k, "rate": r.value if r.n else None, "ci95": list(r.ci),
                             "errors": sum(e.error is not None for e in brun.results)})
@@ -98,6 +101,7 @@ def ablation_report(cfg: AblateConfig, ablation: str, out: Path) -> dict[str, An
             pooled_runs.setdefault(v, []).append(run.results)
     pooled = _pooled(cfg, variants, pooled_runs, shared)
     return {"ablation": ablation, "paper_choice": choice, "variants": variants, "seeds": cfg.seeds, "rows": rows,
+            "deviations": list(deviations),
             "paired": pairs, "pooled": pooled,
             "config": {"dataset": cfg.dataset, "train_config": cfg.train_config, "train": cfg.train,
                        "eval": dataclasses.asdict(cfg.eval), "speed_calls": cfg.speed_calls, "threads": cfg.threads},
@@ -274,6 +278,9 @@ def report_markdown(rep: dict[str, Any]) -> str:
         if a == "decoding":
             cells.append(f"{r['paper_tokens_per_s']:.1f}" if r.get("paper_tokens_per_s") is not None else "–")
         lines.append("| " + " | ".join(cells) + " |")
+    if rep.get("deviations"):
+        lines += ["", "Deviations from the official protocol, as the runs record them:", ""]
+        lines += [f"- {d}" for d in rep["deviations"]]
     if rep["paired"]:
         lines += ["", "Paired on identical episodes (`vla_bench.compare`; B - A, Newcombe 95% interval, exact McNemar "
                   "p):", "", "| seed | A | B | n | A only | B only | B - A | 95% CI | p |", "|---|---|---|---|---|---|---|---|---|"]
